@@ -1,0 +1,6 @@
+//! `afro doctor`.
+
+pub fn run() -> anyhow::Result<()> {
+    print!("{}", afro_lowering::doctor::report()?);
+    Ok(())
+}

@@ -1,0 +1,63 @@
+//! The `afro` command line. One `run(argv)` serves both front ends: the Rust binary (which embeds CPython)
+//! and the abi3 wheel (`afro ...` / `python -m afro ...` inside an existing Python).
+
+pub mod bench;
+pub mod cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "afro",
+    version,
+    about = "AFRO toolkit: model specs lowered to JAX, MJX environments, pretraining and policies"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Report the Python environment, packages, JAX backend and devices, MuJoCo and caches (creates the
+    /// environment on first use).
+    Doctor,
+    /// Check a model file and emit its summary, jaxpr, StableHLO or a serialized jax.export artifact.
+    Compile(cmd::compile::Args),
+    /// Train a model file's loss on synthetic teacher-student data (the small default job).
+    Fit(cmd::fit::Args),
+    /// Benchmarks that print ratios against a baseline measured in the same process.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Parses `argv` (program name first) and runs the command; returns the process exit code.
+pub fn run(argv: Vec<String>) -> i32 {
+    let cli = match Cli::try_parse_from(&argv) {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { 2 } else { 0 };
+        }
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("AFRO_LOG")
+                .unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+    let result = match cli.command {
+        Command::Doctor => cmd::doctor::run(),
+        Command::Compile(a) => cmd::compile::run(a),
+        Command::Fit(a) => cmd::fit::run(a),
+        Command::Bench(b) => bench::run(b),
+    };
+    match result {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            1
+        }
+    }
+}

@@ -1,0 +1,3 @@
+fn main() {
+    std::process::exit(afro::run(std::env::args().collect()));
+}
