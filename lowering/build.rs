@@ -5,11 +5,7 @@ fn main() {
     if let Some(exe) = cfg.executable() {
         println!("cargo:rustc-env=AFRO_BUILD_PYTHON={exe}");
     }
-    println!(
-        "cargo:rustc-env=AFRO_BUILD_PYTHON_VERSION={}.{}",
-        cfg.version().major,
-        cfg.version().minor
-    );
+    println!("cargo:rustc-env=AFRO_BUILD_PYTHON_VERSION={}.{}", cfg.version().major, cfg.version().minor);
     println!("cargo:rerun-if-env-changed=PYO3_PYTHON");
     pyo3_build_config::add_libpython_rpath_link_args();
 }

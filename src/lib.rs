@@ -22,6 +22,9 @@ pub enum Command {
     /// Report the Python environment, packages, JAX backend and devices, MuJoCo and caches (creates the
     /// environment on first use).
     Doctor,
+    /// Print the directory of the project's venv (without creating it); for scripts.
+    #[command(hide = true)]
+    EnvPath,
     /// Check a model file and emit its summary, jaxpr, StableHLO or a serialized jax.export artifact.
     Compile(cmd::compile::Args),
     /// Train a model file's loss on synthetic teacher-student data (the small default job).
@@ -41,14 +44,15 @@ pub fn run(argv: Vec<String>) -> i32 {
         }
     };
     let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("AFRO_LOG")
-                .unwrap_or_else(|_| "warn".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("AFRO_LOG").unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .try_init();
     let result = match cli.command {
         Command::Doctor => cmd::doctor::run(),
+        Command::EnvPath => {
+            println!("{}", afro_lowering::pyenv::venv_dir().display());
+            Ok(())
+        }
         Command::Compile(a) => cmd::compile::run(a),
         Command::Fit(a) => cmd::fit::run(a),
         Command::Bench(b) => bench::run(b),

@@ -2,9 +2,7 @@
 //! Every method infers the result type at once, so a bad spec fails where it is written.
 
 use crate::error::{Result, SpecError};
-use crate::graph::{
-    BinaryOp, Graph, Init, Node, Op, ParamSpec, ReduceKind, SinCosOrder, UnaryOp, ValueId,
-};
+use crate::graph::{BinaryOp, Graph, Init, Node, Op, ParamSpec, ReduceKind, SinCosOrder, UnaryOp, ValueId};
 use crate::infer::infer;
 use crate::types::{DType, Dim, TensorType};
 
@@ -18,18 +16,11 @@ pub struct Tensor {
 impl Tensor {
     /// The dimension called `name` (panics if absent: use `ty.dim` to test).
     pub fn dim(&self, name: &str) -> Dim {
-        self.ty
-            .dim(name)
-            .cloned()
-            .unwrap_or_else(|| panic!("no dimension `{name}` in {}", self.ty))
+        self.ty.dim(name).cloned().unwrap_or_else(|| panic!("no dimension `{name}` in {}", self.ty))
     }
 
     pub fn last_dim(&self) -> Dim {
-        self.ty
-            .dims
-            .last()
-            .cloned()
-            .expect("scalar has no last dimension")
+        self.ty.dims.last().cloned().expect("scalar has no last dimension")
     }
 }
 
@@ -40,13 +31,7 @@ pub struct ModelBuilder {
 
 impl ModelBuilder {
     pub fn new(name: impl Into<String>) -> ModelBuilder {
-        ModelBuilder {
-            graph: Graph {
-                name: name.into(),
-                ..Graph::default()
-            },
-            scope: vec![],
-        }
+        ModelBuilder { graph: Graph { name: name.into(), ..Graph::default() }, scope: vec![] }
     }
 
     /// The current scope as a dotted path (`""` at the root).
@@ -65,9 +50,7 @@ impl ModelBuilder {
     /// Runs `f` inside the child scope `name`; parameters made there are called `<path>.<name>.<param>`.
     pub fn scoped<T>(&mut self, name: &str, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
         if name.is_empty() || name.contains('.') {
-            return Err(SpecError::Spec(format!(
-                "scope name `{name}` must be non-empty and without dots"
-            )));
+            return Err(SpecError::Spec(format!("scope name `{name}` must be non-empty and without dots")));
         }
         self.scope.push(name.to_string());
         let out = f(self);
@@ -77,17 +60,8 @@ impl ModelBuilder {
 
     fn push(&mut self, op: Op, inputs: Vec<ValueId>, ty: TensorType) -> Tensor {
         let id = ValueId(self.graph.nodes.len());
-        let path = if self.scope.is_empty() {
-            "<root>".to_string()
-        } else {
-            self.path()
-        };
-        self.graph.nodes.push(Node {
-            op,
-            inputs,
-            ty: ty.clone(),
-            path,
-        });
+        let path = if self.scope.is_empty() { "<root>".to_string() } else { self.path() };
+        self.graph.nodes.push(Node { op, inputs, ty: ty.clone(), path });
         Tensor { id, ty }
     }
 
@@ -96,72 +70,40 @@ impl ModelBuilder {
             return Err(SpecError::Spec(format!("input `{name}` is declared twice")));
         }
         let ty = TensorType::new(dtype, dims);
-        let t = self.push(
-            Op::Input {
-                name: name.to_string(),
-            },
-            vec![],
-            ty,
-        );
+        let t = self.push(Op::Input { name: name.to_string() }, vec![], ty);
         self.graph.inputs.push((name.to_string(), t.id));
         Ok(t)
     }
 
     /// A parameter called `<scope>.<local>`.
-    pub fn param(
-        &mut self,
-        local: &str,
-        dims: Vec<Dim>,
-        dtype: DType,
-        init: Init,
-    ) -> Result<Tensor> {
+    pub fn param(&mut self, local: &str, dims: Vec<Dim>, dtype: DType, init: Init) -> Result<Tensor> {
         let name = self.qualified(local);
         if self.graph.params.iter().any(|p| p.name == name) {
-            return Err(SpecError::Spec(format!(
-                "parameter `{name}` is defined twice (reuse the scope?)"
-            )));
+            return Err(SpecError::Spec(format!("parameter `{name}` is defined twice (reuse the scope?)")));
         }
         let ty = TensorType::new(dtype, dims);
         if ty.numel().is_none() {
-            return Err(SpecError::op(
-                &name,
-                "param",
-                format!("parameter shapes must be known, got {ty}"),
-            ));
+            return Err(SpecError::op(&name, "param", format!("parameter shapes must be known, got {ty}")));
         }
-        self.graph.params.push(ParamSpec {
-            name: name.clone(),
-            ty: ty.clone(),
-            init,
-        });
+        self.graph.params.push(ParamSpec { name: name.clone(), ty: ty.clone(), init });
         Ok(self.push(Op::Param { name }, vec![], ty))
     }
 
     pub fn scalar(&mut self, value: f64, dtype: DType) -> Tensor {
-        self.push(
-            Op::Scalar { value, dtype },
-            vec![],
-            TensorType::scalar(dtype),
-        )
+        self.push(Op::Scalar { value, dtype }, vec![], TensorType::scalar(dtype))
     }
 
     /// Adds any op; the result type comes from shape inference.
     pub fn apply(&mut self, op: Op, inputs: &[&Tensor]) -> Result<Tensor> {
         let types: Vec<&TensorType> = inputs.iter().map(|t| &t.ty).collect();
-        let path = if self.scope.is_empty() {
-            "<root>".to_string()
-        } else {
-            self.path()
-        };
+        let path = if self.scope.is_empty() { "<root>".to_string() } else { self.path() };
         let ty = infer(&op, &types, &path)?;
         Ok(self.push(op, inputs.iter().map(|t| t.id).collect(), ty))
     }
 
     pub fn output(&mut self, name: &str, t: &Tensor) -> Result<()> {
         if self.graph.outputs.iter().any(|(n, _)| n == name) {
-            return Err(SpecError::Spec(format!(
-                "output `{name}` is declared twice"
-            )));
+            return Err(SpecError::Spec(format!("output `{name}` is declared twice")));
         }
         self.graph.outputs.push((name.to_string(), t.id));
         Ok(())
@@ -174,10 +116,7 @@ impl ModelBuilder {
 
     pub fn finish(self) -> Result<Graph> {
         if self.graph.outputs.is_empty() {
-            return Err(SpecError::Spec(format!(
-                "model `{}` declares no output",
-                self.graph.name
-            )));
+            return Err(SpecError::Spec(format!("model `{}` declares no output", self.graph.name)));
         }
         Ok(self.graph)
     }
@@ -235,22 +174,11 @@ impl ModelBuilder {
     }
 
     pub fn einsum(&mut self, a: &Tensor, b: &Tensor, out: &[&str]) -> Result<Tensor> {
-        self.apply(
-            Op::Einsum {
-                out: out.iter().map(|s| s.to_string()).collect(),
-            },
-            &[a, b],
-        )
+        self.apply(Op::Einsum { out: out.iter().map(|s| s.to_string()).collect() }, &[a, b])
     }
 
     pub fn reduce(&mut self, kind: ReduceKind, x: &Tensor, dims: &[&str]) -> Result<Tensor> {
-        self.apply(
-            Op::Reduce {
-                kind,
-                dims: dims.iter().map(|s| s.to_string()).collect(),
-            },
-            &[x],
-        )
+        self.apply(Op::Reduce { kind, dims: dims.iter().map(|s| s.to_string()).collect() }, &[x])
     }
 
     pub fn mean(&mut self, x: &Tensor, dims: &[&str]) -> Result<Tensor> {
@@ -271,57 +199,28 @@ impl ModelBuilder {
         if names.is_empty() {
             return Ok(x.clone());
         }
-        self.apply(
-            Op::Reduce {
-                kind: ReduceKind::Mean,
-                dims: names,
-            },
-            &[x],
-        )
+        self.apply(Op::Reduce { kind: ReduceKind::Mean, dims: names }, &[x])
     }
 
     pub fn softmax(&mut self, x: &Tensor, dim: &str) -> Result<Tensor> {
-        self.apply(
-            Op::Softmax {
-                dim: dim.to_string(),
-            },
-            &[x],
-        )
+        self.apply(Op::Softmax { dim: dim.to_string() }, &[x])
     }
 
     pub fn concat(&mut self, xs: &[&Tensor], dim: &str) -> Result<Tensor> {
-        self.apply(
-            Op::Concat {
-                dim: dim.to_string(),
-            },
-            xs,
-        )
+        self.apply(Op::Concat { dim: dim.to_string() }, xs)
     }
 
     pub fn slice(&mut self, x: &Tensor, dim: &str, start: usize, len: usize) -> Result<Tensor> {
-        self.apply(
-            Op::Slice {
-                dim: dim.to_string(),
-                start,
-                len,
-            },
-            &[x],
-        )
+        self.apply(Op::Slice { dim: dim.to_string(), start, len }, &[x])
     }
 
     /// Splits `dim` into `parts` equal slices.
     pub fn split(&mut self, x: &Tensor, dim: &str, parts: usize) -> Result<Vec<Tensor>> {
         let n = x.ty.dim(dim).and_then(|d| d.size.known()).unwrap_or(0);
-        if parts == 0 || n % parts != 0 {
-            return Err(SpecError::op(
-                &self.path(),
-                "split",
-                format!("cannot split `{dim}` of {} into {parts}", x.ty),
-            ));
+        if parts == 0 || !n.is_multiple_of(parts) {
+            return Err(SpecError::op(&self.path(), "split", format!("cannot split `{dim}` of {} into {parts}", x.ty)));
         }
-        (0..parts)
-            .map(|i| self.slice(x, dim, i * n / parts, n / parts))
-            .collect()
+        (0..parts).map(|i| self.slice(x, dim, i * n / parts, n / parts)).collect()
     }
 
     pub fn reshape(&mut self, x: &Tensor, dims: Vec<Dim>) -> Result<Tensor> {
@@ -329,12 +228,7 @@ impl ModelBuilder {
     }
 
     pub fn transpose(&mut self, x: &Tensor, order: &[&str]) -> Result<Tensor> {
-        self.apply(
-            Op::Transpose {
-                order: order.iter().map(|s| s.to_string()).collect(),
-            },
-            &[x],
-        )
+        self.apply(Op::Transpose { order: order.iter().map(|s| s.to_string()).collect() }, &[x])
     }
 
     pub fn broadcast_to(&mut self, x: &Tensor, dims: Vec<Dim>) -> Result<Tensor> {
@@ -342,49 +236,15 @@ impl ModelBuilder {
     }
 
     pub fn gather(&mut self, data: &Tensor, indices: &Tensor, dim: &str) -> Result<Tensor> {
-        self.apply(
-            Op::Gather {
-                dim: dim.to_string(),
-            },
-            &[data, indices],
-        )
+        self.apply(Op::Gather { dim: dim.to_string() }, &[data, indices])
     }
 
-    pub fn top_k(
-        &mut self,
-        x: &Tensor,
-        dim: &str,
-        k: usize,
-        largest: bool,
-        out_dim: &str,
-    ) -> Result<Tensor> {
-        self.apply(
-            Op::TopK {
-                dim: dim.to_string(),
-                k,
-                largest,
-                out_dim: out_dim.to_string(),
-            },
-            &[x],
-        )
+    pub fn top_k(&mut self, x: &Tensor, dim: &str, k: usize, largest: bool, out_dim: &str) -> Result<Tensor> {
+        self.apply(Op::TopK { dim: dim.to_string(), k, largest, out_dim: out_dim.to_string() }, &[x])
     }
 
-    pub fn sinusoidal(
-        &mut self,
-        t: &Tensor,
-        dim: Dim,
-        order: SinCosOrder,
-        shift: usize,
-    ) -> Result<Tensor> {
-        self.apply(
-            Op::Sinusoidal {
-                dim,
-                max_period: 10_000.0,
-                order,
-                shift,
-            },
-            &[t],
-        )
+    pub fn sinusoidal(&mut self, t: &Tensor, dim: Dim, order: SinCosOrder, shift: usize) -> Result<Tensor> {
+        self.apply(Op::Sinusoidal { dim, max_period: 10_000.0, order, shift }, &[t])
     }
 
     pub fn stop_gradient(&mut self, x: &Tensor) -> Result<Tensor> {
@@ -395,14 +255,7 @@ impl ModelBuilder {
         self.apply(Op::Cast { dtype }, &[x])
     }
 
-    pub fn attention(
-        &mut self,
-        q: &Tensor,
-        k: &Tensor,
-        v: &Tensor,
-        heads: usize,
-        causal: bool,
-    ) -> Result<Tensor> {
+    pub fn attention(&mut self, q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, causal: bool) -> Result<Tensor> {
         self.apply(Op::Attention { heads, causal }, &[q, k, v])
     }
 

@@ -240,10 +240,7 @@ impl Op {
 
     /// Whether the op consumes the call's random key.
     pub fn uses_rng(&self) -> bool {
-        matches!(
-            self,
-            Op::RandomNormal { .. } | Op::RandomInt { .. } | Op::Dropout { .. }
-        )
+        matches!(self, Op::RandomNormal { .. } | Op::RandomInt { .. } | Op::Dropout { .. })
     }
 }
 
@@ -288,17 +285,11 @@ impl Graph {
     }
 
     pub fn input_type(&self, name: &str) -> Option<&TensorType> {
-        self.inputs
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, id)| &self.node(*id).ty)
+        self.inputs.iter().find(|(n, _)| n == name).map(|(_, id)| &self.node(*id).ty)
     }
 
     pub fn output(&self, name: &str) -> Option<ValueId> {
-        self.outputs
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, id)| *id)
+        self.outputs.iter().find(|(n, _)| n == name).map(|(_, id)| *id)
     }
 
     pub fn param(&self, name: &str) -> Option<&ParamSpec> {

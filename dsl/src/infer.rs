@@ -25,10 +25,7 @@ impl Ctx<'_> {
         if allowed.contains(&self.inputs.len()) {
             Ok(())
         } else {
-            self.err(format!(
-                "takes {allowed:?} inputs, got {}",
-                self.inputs.len()
-            ))
+            self.err(format!("takes {allowed:?} inputs, got {}", self.inputs.len()))
         }
     }
 
@@ -58,10 +55,7 @@ impl Ctx<'_> {
     fn known(&self, d: &Dim) -> Result<usize> {
         match d.size {
             Size::Known(n) => Ok(n),
-            Size::Sym(ref s) => self.err(format!(
-                "dimension `{}` must have a known size here, not symbol {s}",
-                d.name
-            )),
+            Size::Sym(ref s) => self.err(format!("dimension `{}` must have a known size here, not symbol {s}", d.name)),
         }
     }
 }
@@ -80,9 +74,7 @@ fn broadcast(cx: &Ctx, a: &TensorType, b: &TensorType) -> Result<Vec<Dim>> {
             (Some(x), Some(y)) if y.size == Size::Known(1) => x.clone(),
             (Some(x), Some(y)) if x.size == Size::Known(1) => y.clone(),
             (Some(x), Some(y)) => {
-                return cx.err(format!(
-                    "cannot broadcast dimension {x} against {y} ({a} with {b})"
-                ));
+                return cx.err(format!("cannot broadcast dimension {x} against {y} ({a} with {b})"));
             }
             (None, None) => unreachable!(),
         };
@@ -106,17 +98,8 @@ fn same_numel(cx: &Ctx, from: &[Dim], to: &[Dim]) -> Result<()> {
         (known, syms)
     };
     if split(from) != split(to) {
-        let show = |ds: &[Dim]| {
-            ds.iter()
-                .map(|d| d.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
-        return cx.err(format!(
-            "element counts differ: [{}] vs [{}]",
-            show(from),
-            show(to)
-        ));
+        let show = |ds: &[Dim]| ds.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ");
+        return cx.err(format!("element counts differ: [{}] vs [{}]", show(from), show(to)));
     }
     Ok(())
 }
@@ -130,31 +113,18 @@ fn unique_names(cx: &Ctx, dims: &[Dim]) -> Result<()> {
     Ok(())
 }
 
-fn conv_out_len(
-    cx: &Ctx,
-    len: &Dim,
-    k: usize,
-    stride: usize,
-    pad: usize,
-    dil: usize,
-) -> Result<usize> {
+fn conv_out_len(cx: &Ctx, len: &Dim, k: usize, stride: usize, pad: usize, dil: usize) -> Result<usize> {
     let l = cx.known(len)?;
     let span = dil * (k - 1) + 1;
     if l + 2 * pad < span {
-        return cx.err(format!(
-            "length {l} (+2x{pad} padding) is shorter than the kernel span {span}"
-        ));
+        return cx.err(format!("length {l} (+2x{pad} padding) is shorter than the kernel span {span}"));
     }
     Ok((l + 2 * pad - span) / stride + 1)
 }
 
 /// Infers the result type of `op` applied to `inputs`; `path` names the layer for messages.
 pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> {
-    let cx = Ctx {
-        path,
-        op: op.kind(),
-        inputs,
-    };
+    let cx = Ctx { path, op: op.kind(), inputs };
     let x = inputs.first().copied();
     match op {
         Op::Input { .. } | Op::Param { .. } | Op::Scalar { .. } => {
@@ -183,10 +153,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
         Op::Binary(_) => {
             cx.arity(&[2])?;
             let dtype = cx.same_dtype()?;
-            Ok(TensorType::new(
-                dtype,
-                broadcast(&cx, inputs[0], inputs[1])?,
-            ))
+            Ok(TensorType::new(dtype, broadcast(&cx, inputs[0], inputs[1])?))
         }
         Op::MatMul => {
             cx.arity(&[2])?;
@@ -197,9 +164,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             }
             let (k1, k2) = (a.last().unwrap(), &b.dims[0]);
             if k1 != k2 {
-                return cx.err(format!(
-                    "contracted dimensions differ: {k1} in {a} vs {k2} in {b}"
-                ));
+                return cx.err(format!("contracted dimensions differ: {k1} in {a} vs {k2} in {b}"));
             }
             let mut dims = a.dims[..a.rank() - 1].to_vec();
             dims.push(b.dims[1].clone());
@@ -212,19 +177,14 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let all: Vec<&Dim> = inputs.iter().flat_map(|t| t.dims.iter()).collect();
             for d in &all {
                 if let Some(e) = all.iter().find(|e| e.name == d.name && e.size != d.size) {
-                    return cx.err(format!(
-                        "dimension `{}` has two sizes: {} and {}",
-                        d.name, d.size, e.size
-                    ));
+                    return cx.err(format!("dimension `{}` has two sizes: {} and {}", d.name, d.size, e.size));
                 }
             }
             let mut dims = vec![];
             for name in out {
                 match all.iter().find(|d| &d.name == name) {
                     Some(d) => dims.push((*d).clone()),
-                    None => {
-                        return cx.err(format!("output dimension `{name}` is in neither input"))
-                    }
+                    None => return cx.err(format!("output dimension `{name}` is in neither input")),
                 }
             }
             unique_names(&cx, &dims)?;
@@ -242,12 +202,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             for d in dims {
                 cx.axis(x, d)?;
             }
-            let kept = x
-                .dims
-                .iter()
-                .filter(|d| !dims.contains(&d.name))
-                .cloned()
-                .collect();
+            let kept = x.dims.iter().filter(|d| !dims.contains(&d.name)).cloned().collect();
             Ok(TensorType::new(x.dtype, kept))
         }
         Op::Softmax { dim } => {
@@ -277,11 +232,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             }
             Ok(x.clone())
         }
-        Op::GroupNorm {
-            groups,
-            eps,
-            affine,
-        } => {
+        Op::GroupNorm { groups, eps, affine } => {
             cx.arity(if *affine { &[3] } else { &[1] })?;
             let x = x.unwrap();
             cx.float(x)?;
@@ -305,27 +256,14 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             }
             Ok(x.clone())
         }
-        Op::Conv1d {
-            stride,
-            padding,
-            dilation,
-            out_length,
-        }
-        | Op::ConvTranspose1d {
-            stride,
-            padding,
-            dilation,
-            out_length,
-            ..
-        } => {
+        Op::Conv1d { stride, padding, dilation, out_length }
+        | Op::ConvTranspose1d { stride, padding, dilation, out_length, .. } => {
             let transpose = matches!(op, Op::ConvTranspose1d { .. });
             cx.arity(&[2, 3])?;
             let dtype = cx.same_dtype()?;
             let (x, w) = (inputs[0], inputs[1]);
             if x.rank() < 2 || w.rank() != 3 {
-                return cx.err(format!(
-                    "needs x[..., c_in, length] and a rank-3 weight, got {x} and {w}"
-                ));
+                return cx.err(format!("needs x[..., c_in, length] and a rank-3 weight, got {x} and {w}"));
             }
             if *stride == 0 || *dilation == 0 {
                 return cx.err("stride and dilation must be at least 1");
@@ -333,15 +271,9 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let c_in = &x.dims[x.rank() - 2];
             let len = &x.dims[x.rank() - 1];
             // Conv1d weight [c_out, c_in, k]; ConvTranspose1d weight [c_in, c_out, k] (PyTorch layouts).
-            let (w_in, w_out) = if transpose {
-                (&w.dims[0], &w.dims[1])
-            } else {
-                (&w.dims[1], &w.dims[0])
-            };
+            let (w_in, w_out) = if transpose { (&w.dims[0], &w.dims[1]) } else { (&w.dims[1], &w.dims[0]) };
             if w_in != c_in {
-                return cx.err(format!(
-                    "input channels {c_in} of {x} do not match weight in-channels {w_in} of {w}"
-                ));
+                return cx.err(format!("input channels {c_in} of {x} do not match weight in-channels {w_in} of {w}"));
             }
             if let Some(b) = inputs.get(2) {
                 if b.dims != vec![w_out.clone()] {
@@ -352,9 +284,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let l_out = if let Op::ConvTranspose1d { output_padding, .. } = op {
                 let l = cx.known(len)?;
                 if *output_padding >= (*stride).max(*dilation) {
-                    return cx.err(format!(
-                        "output_padding {output_padding} must be below stride or dilation"
-                    ));
+                    return cx.err(format!("output_padding {output_padding} must be below stride or dilation"));
                 }
                 let full = (l - 1) * stride + dilation * (k - 1) + output_padding + 1;
                 if full <= 2 * padding {
@@ -383,18 +313,10 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
                 return cx.err("q, k and v must share their leading dimensions");
             }
             if q.dims[r - 1] != k.dims[r - 1] {
-                return cx.err(format!(
-                    "query features {} differ from key features {}",
-                    q.dims[r - 1],
-                    k.dims[r - 1]
-                ));
+                return cx.err(format!("query features {} differ from key features {}", q.dims[r - 1], k.dims[r - 1]));
             }
             if k.dims[r - 2] != v.dims[r - 2] {
-                return cx.err(format!(
-                    "keys have {} positions, values {}",
-                    k.dims[r - 2],
-                    v.dims[r - 2]
-                ));
+                return cx.err(format!("keys have {} positions, values {}", k.dims[r - 2], v.dims[r - 2]));
             }
             for t in [q, v] {
                 let e = cx.known(&t.dims[r - 1])?;
@@ -416,13 +338,10 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let mut total = 0;
             for t in inputs {
                 let bx = cx.axis(t, dim)?;
-                let same_rest = t.rank() == a.rank()
-                    && bx == ax
-                    && (0..a.rank()).all(|i| i == ax || t.dims[i] == a.dims[i]);
+                let same_rest =
+                    t.rank() == a.rank() && bx == ax && (0..a.rank()).all(|i| i == ax || t.dims[i] == a.dims[i]);
                 if !same_rest {
-                    return cx.err(format!(
-                        "all inputs must match except along `{dim}`: {a} vs {t}"
-                    ));
+                    return cx.err(format!("all inputs must match except along `{dim}`: {a} vs {t}"));
                 }
                 total += cx.known(&t.dims[bx])?;
             }
@@ -436,10 +355,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let ax = cx.axis(x, dim)?;
             let n = cx.known(&x.dims[ax])?;
             if *len == 0 || start + len > n {
-                return cx.err(format!(
-                    "slice [{start}, {}) is outside `{dim}` of size {n}",
-                    start + len
-                ));
+                return cx.err(format!("slice [{start}, {}) is outside `{dim}` of size {n}", start + len));
             }
             let mut dims = x.dims.clone();
             dims[ax] = Dim::new(dim.clone(), *len);
@@ -456,10 +372,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             cx.arity(&[1])?;
             let x = x.unwrap();
             if order.len() != x.rank() {
-                return cx.err(format!(
-                    "order {order:?} must name all {} dimensions of {x}",
-                    x.rank()
-                ));
+                return cx.err(format!("order {order:?} must name all {} dimensions of {x}", x.rank()));
             }
             let mut dims = vec![];
             for name in order {
@@ -488,18 +401,14 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let ax = cx.axis(data, dim)?;
             let prefix = &data.dims[..ax];
             if idx.rank() < ax || idx.dims[..ax] != *prefix {
-                return cx.err(format!(
-                    "indices {idx} must start with the dimensions before `{dim}` in {data}"
-                ));
+                return cx.err(format!("indices {idx} must start with the dimensions before `{dim}` in {data}"));
             }
             let mut dims = idx.dims.clone();
             dims.extend_from_slice(&data.dims[ax + 1..]);
             unique_names(&cx, &dims)?;
             Ok(TensorType::new(data.dtype, dims))
         }
-        Op::TopK {
-            dim, k, out_dim, ..
-        } => {
+        Op::TopK { dim, k, out_dim, .. } => {
             cx.arity(&[1])?;
             let x = x.unwrap();
             let ax = cx.axis(x, dim)?;
@@ -517,19 +426,12 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             let x = x.unwrap();
             let n = cx.known(dim)?;
             if n % 2 != 0 || n / 2 <= *shift {
-                return cx.err(format!(
-                    "embedding size {n} must be even and above {}",
-                    2 * shift
-                ));
+                return cx.err(format!("embedding size {n} must be even and above {}", 2 * shift));
             }
             let mut dims = x.dims.clone();
             dims.push(dim.clone());
             unique_names(&cx, &dims)?;
-            let dtype = if x.dtype.is_float() {
-                x.dtype
-            } else {
-                DType::F32
-            };
+            let dtype = if x.dtype.is_float() { x.dtype } else { DType::F32 };
             Ok(TensorType::new(dtype, dims))
         }
         Op::RandomNormal { dims, dtype } => {

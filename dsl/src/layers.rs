@@ -53,31 +53,16 @@ impl Activation {
 
 fn known(b: &ModelBuilder, d: &Dim, what: &str) -> Result<usize> {
     d.size.known().ok_or_else(|| {
-        SpecError::op(
-            &b.path(),
-            what,
-            format!("dimension {d} must have a known size for a parameterised layer"),
-        )
+        SpecError::op(&b.path(), what, format!("dimension {d} must have a known size for a parameterised layer"))
     })
 }
 
 impl ModelBuilder {
     /// `y = x @ W + b` over x's last dimension; W is `[in, out]`.
-    pub fn linear(
-        &mut self,
-        name: &str,
-        x: &Tensor,
-        out: Dim,
-        init: LinearInit,
-        bias: bool,
-    ) -> Result<Tensor> {
+    pub fn linear(&mut self, name: &str, x: &Tensor, out: Dim, init: LinearInit, bias: bool) -> Result<Tensor> {
         self.scoped(name, |b| {
             let Some(inp) = x.ty.last().cloned() else {
-                return Err(SpecError::op(
-                    &b.path(),
-                    "linear",
-                    format!("needs at least one dimension, got {}", x.ty),
-                ));
+                return Err(SpecError::op(&b.path(), "linear", format!("needs at least one dimension, got {}", x.ty)));
             };
             let fan_in = known(b, &inp, "linear")?;
             let fan_out = known(b, &out, "linear")?;
@@ -114,11 +99,7 @@ impl ModelBuilder {
         init: LinearInit,
     ) -> Result<Tensor> {
         if widths.is_empty() {
-            return Err(SpecError::op(
-                &self.path(),
-                "mlp",
-                "needs at least one layer width",
-            ));
+            return Err(SpecError::op(&self.path(), "mlp", "needs at least one layer width"));
         }
         self.scoped(name, |b| {
             let mut h = x.clone();
@@ -133,29 +114,14 @@ impl ModelBuilder {
     }
 
     /// LayerNorm over `dim`, with a learned scale (ones) and bias (zeros) when `affine`.
-    pub fn layer_norm(
-        &mut self,
-        name: &str,
-        x: &Tensor,
-        dim: &str,
-        eps: f64,
-        affine: bool,
-    ) -> Result<Tensor> {
+    pub fn layer_norm(&mut self, name: &str, x: &Tensor, dim: &str, eps: f64, affine: bool) -> Result<Tensor> {
         self.scoped(name, |b| {
-            let op = Op::LayerNorm {
-                dim: dim.to_string(),
-                eps,
-                affine,
-            };
+            let op = Op::LayerNorm { dim: dim.to_string(), eps, affine };
             if !affine {
                 return b.apply(op, &[x]);
             }
             let Some(d) = x.ty.dim(dim).cloned() else {
-                return Err(SpecError::op(
-                    &b.path(),
-                    "layer_norm",
-                    format!("no dimension named `{dim}` in {}", x.ty),
-                ));
+                return Err(SpecError::op(&b.path(), "layer_norm", format!("no dimension named `{dim}` in {}", x.ty)));
             };
             let w = b.param("weight", vec![d.clone()], x.ty.dtype, Init::Ones)?;
             let bias = b.param("bias", vec![d], x.ty.dtype, Init::Zeros)?;
@@ -164,13 +130,7 @@ impl ModelBuilder {
     }
 
     /// GroupNorm on `[..., channels, length]` with per-channel scale and bias.
-    pub fn group_norm(
-        &mut self,
-        name: &str,
-        x: &Tensor,
-        groups: usize,
-        eps: f64,
-    ) -> Result<Tensor> {
+    pub fn group_norm(&mut self, name: &str, x: &Tensor, groups: usize, eps: f64) -> Result<Tensor> {
         self.scoped(name, |b| {
             if x.ty.rank() < 2 {
                 return Err(SpecError::op(
@@ -182,14 +142,7 @@ impl ModelBuilder {
             let c = x.ty.dims[x.ty.rank() - 2].clone();
             let w = b.param("weight", vec![c.clone()], x.ty.dtype, Init::Ones)?;
             let bias = b.param("bias", vec![c], x.ty.dtype, Init::Zeros)?;
-            b.apply(
-                Op::GroupNorm {
-                    groups,
-                    eps,
-                    affine: true,
-                },
-                &[x, &w, &bias],
-            )
+            b.apply(Op::GroupNorm { groups, eps, affine: true }, &[x, &w, &bias])
         })
     }
 
@@ -214,18 +167,8 @@ impl ModelBuilder {
                 x.ty.dtype,
                 Init::TorchDefault { fan_in },
             )?;
-            let bias = b.param(
-                "bias",
-                vec![out_channels],
-                x.ty.dtype,
-                Init::TorchDefault { fan_in },
-            )?;
-            let op = Op::Conv1d {
-                stride,
-                padding,
-                dilation: 1,
-                out_length: out_length.to_string(),
-            };
+            let bias = b.param("bias", vec![out_channels], x.ty.dtype, Init::TorchDefault { fan_in })?;
+            let op = Op::Conv1d { stride, padding, dilation: 1, out_length: out_length.to_string() };
             b.apply(op, &[x, &w, &bias])
         })
     }
@@ -252,12 +195,7 @@ impl ModelBuilder {
                 x.ty.dtype,
                 Init::TorchDefault { fan_in },
             )?;
-            let bias = b.param(
-                "bias",
-                vec![out_channels],
-                x.ty.dtype,
-                Init::TorchDefault { fan_in },
-            )?;
+            let bias = b.param("bias", vec![out_channels], x.ty.dtype, Init::TorchDefault { fan_in })?;
             let op = Op::ConvTranspose1d {
                 stride,
                 padding,
@@ -271,20 +209,10 @@ impl ModelBuilder {
 
     /// Multi-head self-attention on `[..., seq, features]` with a fused qkv projection and an output
     /// projection (timm / DiT layout: `<name>.qkv`, `<name>.proj`).
-    pub fn self_attention(
-        &mut self,
-        name: &str,
-        x: &Tensor,
-        heads: usize,
-        init: LinearInit,
-    ) -> Result<Tensor> {
+    pub fn self_attention(&mut self, name: &str, x: &Tensor, heads: usize, init: LinearInit) -> Result<Tensor> {
         self.scoped(name, |b| {
             let Some(feat) = x.ty.last().cloned() else {
-                return Err(SpecError::op(
-                    &b.path(),
-                    "self_attention",
-                    "needs [..., seq, features]",
-                ));
+                return Err(SpecError::op(&b.path(), "self_attention", "needs [..., seq, features]"));
             };
             let e = known(b, &feat, "self_attention")?;
             let qkv = b.linear("qkv", x, Dim::new("qkv", 3 * e), init, true)?;
@@ -305,11 +233,7 @@ impl ModelBuilder {
     ) -> Result<Tensor> {
         self.scoped(name, |b| {
             let Some(feat) = x.ty.last().cloned() else {
-                return Err(SpecError::op(
-                    &b.path(),
-                    "cross_attention",
-                    "needs [..., seq, features]",
-                ));
+                return Err(SpecError::op(&b.path(), "cross_attention", "needs [..., seq, features]"));
             };
             let e = known(b, &feat, "cross_attention")?;
             let q = b.linear("q", x, Dim::new("qk", e), init, true)?;
@@ -335,11 +259,7 @@ impl ModelBuilder {
 
 fn channels(b: &ModelBuilder, x: &Tensor, what: &str) -> Result<Dim> {
     if x.ty.rank() < 2 {
-        return Err(SpecError::op(
-            &b.path(),
-            what,
-            format!("needs [..., channels, length], got {}", x.ty),
-        ));
+        return Err(SpecError::op(&b.path(), what, format!("needs [..., channels, length], got {}", x.ty)));
     }
     Ok(x.ty.dims[x.ty.rank() - 2].clone())
 }

@@ -17,9 +17,7 @@ pub mod types;
 
 pub use builder::{ModelBuilder, Tensor};
 pub use error::{Result, SpecError};
-pub use graph::{
-    BinaryOp, Graph, Init, Node, Op, ParamSpec, ReduceKind, SinCosOrder, UnaryOp, ValueId,
-};
+pub use graph::{BinaryOp, Graph, Init, Node, Op, ParamSpec, ReduceKind, SinCosOrder, UnaryOp, ValueId};
 pub use layers::{Activation, LinearInit};
 pub use optim::{OptimizerSpec, Schedule};
 pub use summary::summary;

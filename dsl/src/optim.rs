@@ -68,11 +68,7 @@ impl OptimizerSpec {
             b2: b2(),
             eps: eps(),
             weight_decay: wd(),
-            schedule: Schedule::WarmupCosine {
-                warmup_steps,
-                decay_steps: total_steps,
-                end_value: 0.0,
-            },
+            schedule: Schedule::WarmupCosine { warmup_steps, decay_steps: total_steps, end_value: 0.0 },
             clip_grad_norm: None,
         }
     }
@@ -80,10 +76,7 @@ impl OptimizerSpec {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(SpecError::Spec(format!("optimizer: {m}")));
         if self.name != "adamw" {
-            return bad(format!(
-                "unknown optimizer `{}` (supported: adamw)",
-                self.name
-            ));
+            return bad(format!("unknown optimizer `{}` (supported: adamw)", self.name));
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad(format!("lr must be positive, got {}", self.lr));
@@ -101,16 +94,9 @@ impl OptimizerSpec {
                 return bad(format!("clip_grad_norm must be positive, got {c}"));
             }
         }
-        if let Schedule::WarmupCosine {
-            warmup_steps,
-            decay_steps,
-            ..
-        } = self.schedule
-        {
+        if let Schedule::WarmupCosine { warmup_steps, decay_steps, .. } = self.schedule {
             if decay_steps <= warmup_steps {
-                return bad(format!(
-                    "decay_steps ({decay_steps}) must exceed warmup_steps ({warmup_steps})"
-                ));
+                return bad(format!("decay_steps ({decay_steps}) must exceed warmup_steps ({warmup_steps})"));
             }
         }
         Ok(())

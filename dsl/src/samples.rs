@@ -13,19 +13,8 @@ pub fn mlp() -> Result<Graph> {
     b.example_dim("B", 32);
     let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("feat", 3)])?;
     let target = b.input_f32("target", vec![Dim::sym("batch", "B"), Dim::new("out", 10)])?;
-    let widths = [
-        Dim::new("hidden", 64),
-        Dim::new("hidden", 64),
-        Dim::new("out", 10),
-    ];
-    let pred = b.mlp(
-        "net",
-        &x,
-        &widths,
-        Activation::Gelu,
-        false,
-        LinearInit::Torch,
-    )?;
+    let widths = [Dim::new("hidden", 64), Dim::new("hidden", 64), Dim::new("out", 10)];
+    let pred = b.mlp("net", &x, &widths, Activation::Gelu, false, LinearInit::Torch)?;
     let loss = b.mse(&pred, &target)?;
     b.output("pred", &pred)?;
     b.output("loss", &loss)?;
@@ -40,38 +29,18 @@ pub fn dit_block(hidden: usize, heads: usize, tokens: usize) -> Result<Graph> {
     let mut b = ModelBuilder::new("dit_block");
     b.example_dim("B", 64);
     let h = Dim::new("hidden", hidden);
-    let x = b.input_f32(
-        "x",
-        vec![Dim::sym("batch", "B"), Dim::new("tok", tokens), h.clone()],
-    )?;
+    let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("tok", tokens), h.clone()])?;
     let c = b.input_f32("c", vec![Dim::sym("batch", "B"), h.clone()])?;
-    let target = b.input_f32(
-        "target",
-        vec![Dim::sym("batch", "B"), Dim::new("tok", tokens), h.clone()],
-    )?;
+    let target = b.input_f32("target", vec![Dim::sym("batch", "B"), Dim::new("tok", tokens), h.clone()])?;
     let y = b.scoped("block", |b| {
         let act = b.activation(Activation::Silu, &c)?;
         let m = b.scoped("adaLN_modulation", |b| {
-            b.linear(
-                "1",
-                &act,
-                Dim::new("mod", 6 * hidden),
-                LinearInit::Zeros,
-                true,
-            )
+            b.linear("1", &act, Dim::new("mod", 6 * hidden), LinearInit::Zeros, true)
         })?;
         let chunks = b.split(&m, "mod", 6)?;
         // Each chunk becomes [B, 1, H] so it broadcasts over the tokens.
-        let bcast = |b: &mut ModelBuilder, t| {
-            b.reshape(
-                t,
-                vec![Dim::sym("batch", "B"), Dim::new("one", 1), h.clone()],
-            )
-        };
-        let mods = chunks
-            .iter()
-            .map(|t| bcast(b, t))
-            .collect::<Result<Vec<_>>>()?;
+        let bcast = |b: &mut ModelBuilder, t| b.reshape(t, vec![Dim::sym("batch", "B"), Dim::new("one", 1), h.clone()]);
+        let mods = chunks.iter().map(|t| bcast(b, t)).collect::<Result<Vec<_>>>()?;
         let (shift_msa, scale_msa, gate_msa) = (&mods[0], &mods[1], &mods[2]);
         let (shift_mlp, scale_mlp, gate_mlp) = (&mods[3], &mods[4], &mods[5]);
         let modulate = |b: &mut ModelBuilder, name: &str, x, shift, scale| {

@@ -86,6 +86,7 @@ fn cos_sin() -> SinCosOrder {
 /// The layers a file can name, each with its own fields (unknown fields are rejected).
 #[derive(Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case", deny_unknown_fields)]
+#[allow(clippy::enum_variant_names)]
 enum Layer {
     Linear {
         input: String,
@@ -292,22 +293,14 @@ pub fn load_model_file(path: &Path) -> Result<ModelSpec> {
         .map_err(|e| SpecError::Spec(format!("cannot read model file {}: {e}", path.display())))?;
     parse_model(&text).map_err(|e| match e {
         SpecError::Spec(m) => SpecError::Spec(format!("{}: {m}", path.display())),
-        SpecError::Op {
-            path: p,
-            op,
-            message,
-        } => SpecError::Op {
-            path: p,
-            op,
-            message: format!("{message} [in {}]", path.display()),
-        },
+        SpecError::Op { path: p, op, message } => {
+            SpecError::Op { path: p, op, message: format!("{message} [in {}]", path.display()) }
+        }
     })
 }
 
 fn parse_dims(list: &[String], what: &str) -> Result<Vec<Dim>> {
-    list.iter()
-        .map(|s| Dim::parse(s).map_err(|e| SpecError::Spec(format!("{what}: {e}"))))
-        .collect()
+    list.iter().map(|s| Dim::parse(s).map_err(|e| SpecError::Spec(format!("{what}: {e}")))).collect()
 }
 
 fn parse_dim(s: &str, what: &str) -> Result<Dim> {
@@ -315,11 +308,7 @@ fn parse_dim(s: &str, what: &str) -> Result<Dim> {
 }
 
 fn parse_dtype(s: &str, what: &str) -> Result<DType> {
-    DType::parse(s).ok_or_else(|| {
-        SpecError::Spec(format!(
-            "{what}: unknown dtype `{s}` (f32, bf16, f16, i32, bool)"
-        ))
-    })
+    DType::parse(s).ok_or_else(|| SpecError::Spec(format!("{what}: unknown dtype `{s}` (f32, bf16, f16, i32, bool)")))
 }
 
 fn from_table<T: DeserializeOwned>(table: toml::Table, what: &str) -> Result<T> {
@@ -330,8 +319,7 @@ fn from_table<T: DeserializeOwned>(table: toml::Table, what: &str) -> Result<T> 
 
 /// Parses a model file's text.
 pub fn parse_model(text: &str) -> Result<ModelSpec> {
-    let file: ModelFile =
-        toml::from_str(text).map_err(|e| SpecError::Spec(e.to_string().trim_end().to_string()))?;
+    let file: ModelFile = toml::from_str(text).map_err(|e| SpecError::Spec(e.to_string().trim_end().to_string()))?;
     let mut b = ModelBuilder::new(&file.model.name);
     for (sym, n) in &file.dims {
         b.example_dim(sym, *n);
@@ -339,35 +327,23 @@ pub fn parse_model(text: &str) -> Result<ModelSpec> {
     let mut values: HashMap<String, Tensor> = HashMap::new();
     for decl in &file.input {
         let what = format!("input `{}`", decl.name);
-        let t = b.input(
-            &decl.name,
-            parse_dtype(&decl.dtype, &what)?,
-            parse_dims(&decl.shape, &what)?,
-        )?;
+        let t = b.input(&decl.name, parse_dtype(&decl.dtype, &what)?, parse_dims(&decl.shape, &what)?)?;
         values.insert(decl.name.clone(), t);
     }
     for mut table in file.layer {
         let name = match table.remove("name") {
             Some(toml::Value::String(s)) => s,
-            _ => {
-                return Err(SpecError::Spec(
-                    "every [[layer]] needs a string `name`".into(),
-                ))
-            }
+            _ => return Err(SpecError::Spec("every [[layer]] needs a string `name`".into())),
         };
         if values.contains_key(&name) {
-            return Err(SpecError::Spec(format!(
-                "layer name `{name}` is already used by another value"
-            )));
+            return Err(SpecError::Spec(format!("layer name `{name}` is already used by another value")));
         }
         let t = build_layer(&mut b, &values, &name, table)?;
         values.insert(name, t);
     }
     for (out, v) in &file.outputs {
         let Some(src) = v.as_str() else {
-            return Err(SpecError::Spec(format!(
-                "output `{out}` must name a value as a string"
-            )));
+            return Err(SpecError::Spec(format!("output `{out}` must name a value as a string")));
         };
         let t = lookup(&values, src, &format!("output `{out}`"))?;
         b.output(out, &t)?;
@@ -375,20 +351,14 @@ pub fn parse_model(text: &str) -> Result<ModelSpec> {
     if let Some(o) = &file.optimizer {
         o.validate()?;
     }
-    Ok(ModelSpec {
-        graph: b.finish()?,
-        optimizer: file.optimizer,
-        description: file.model.description,
-    })
+    Ok(ModelSpec { graph: b.finish()?, optimizer: file.optimizer, description: file.model.description })
 }
 
 fn lookup(values: &HashMap<String, Tensor>, name: &str, what: &str) -> Result<Tensor> {
     values.get(name).cloned().ok_or_else(|| {
         let mut known: Vec<&String> = values.keys().collect();
         known.sort();
-        SpecError::Spec(format!(
-            "{what} refers to unknown value `{name}` (defined so far: {known:?})"
-        ))
+        SpecError::Spec(format!("{what} refers to unknown value `{name}` (defined so far: {known:?})"))
     })
 }
 
@@ -438,35 +408,15 @@ fn build_layer(
 
     let layer: Layer = from_table(table, &what)?;
     match layer {
-        Layer::Linear {
-            input,
-            out,
-            init,
-            bias,
-        } => {
+        Layer::Linear { input, out, init, bias } => {
             let (x, out) = (get(&input)?, parse_dim(&out, &what)?);
-            in_scopes(b, name, &mut |b, n| {
-                b.linear(n, &x, out.clone(), init, bias)
-            })
+            in_scopes(b, name, &mut |b, n| b.linear(n, &x, out.clone(), init, bias))
         }
-        Layer::Mlp {
-            input,
-            widths,
-            activation,
-            final_activation,
-            init,
-        } => {
+        Layer::Mlp { input, widths, activation, final_activation, init } => {
             let (x, widths) = (get(&input)?, parse_dims(&widths, &what)?);
-            in_scopes(b, name, &mut |b, n| {
-                b.mlp(n, &x, &widths, activation, final_activation, init)
-            })
+            in_scopes(b, name, &mut |b, n| b.mlp(n, &x, &widths, activation, final_activation, init))
         }
-        Layer::LayerNorm {
-            input,
-            dim,
-            eps,
-            affine,
-        } => {
+        Layer::LayerNorm { input, dim, eps, affine } => {
             let x = get(&input)?;
             in_scopes(b, name, &mut |b, n| b.layer_norm(n, &x, &dim, eps, affine))
         }
@@ -474,72 +424,31 @@ fn build_layer(
             let x = get(&input)?;
             in_scopes(b, name, &mut |b, n| b.group_norm(n, &x, groups, eps))
         }
-        Layer::Conv1d {
-            input,
-            out,
-            kernel,
-            stride,
-            padding,
-            out_length,
-        } => {
+        Layer::Conv1d { input, out, kernel, stride, padding, out_length } => {
             let (x, out) = (get(&input)?, parse_dim(&out, &what)?);
-            in_scopes(b, name, &mut |b, n| {
-                b.conv1d(n, &x, out.clone(), kernel, stride, padding, &out_length)
-            })
+            in_scopes(b, name, &mut |b, n| b.conv1d(n, &x, out.clone(), kernel, stride, padding, &out_length))
         }
-        Layer::ConvTranspose1d {
-            input,
-            out,
-            kernel,
-            stride,
-            padding,
-            output_padding,
-            out_length,
-        } => {
+        Layer::ConvTranspose1d { input, out, kernel, stride, padding, output_padding, out_length } => {
             let (x, out) = (get(&input)?, parse_dim(&out, &what)?);
             in_scopes(b, name, &mut |b, n| {
-                b.conv_transpose1d(
-                    n,
-                    &x,
-                    out.clone(),
-                    kernel,
-                    stride,
-                    padding,
-                    output_padding,
-                    &out_length,
-                )
+                b.conv_transpose1d(n, &x, out.clone(), kernel, stride, padding, output_padding, &out_length)
             })
         }
         Layer::SelfAttention { input, heads, init } => {
             let x = get(&input)?;
             in_scopes(b, name, &mut |b, n| b.self_attention(n, &x, heads, init))
         }
-        Layer::CrossAttention {
-            input,
-            context,
-            heads,
-            init,
-        } => {
+        Layer::CrossAttention { input, context, heads, init } => {
             let (x, c) = (get(&input)?, get(&context)?);
-            in_scopes(b, name, &mut |b, n| {
-                b.cross_attention(n, &x, &c, heads, init)
-            })
+            in_scopes(b, name, &mut |b, n| b.cross_attention(n, &x, &c, heads, init))
         }
-        Layer::Attention {
-            q,
-            k,
-            v,
-            heads,
-            causal,
-        } => {
+        Layer::Attention { q, k, v, heads, causal } => {
             let (q, k, v) = (get(&q)?, get(&k)?, get(&v)?);
             in_scopes(b, name, &mut |b, _| b.attention(&q, &k, &v, heads, causal))
         }
         Layer::Param { shape, init, dtype } => {
             let (dims, dtype) = (parse_dims(&shape, &what)?, parse_dtype(&dtype, &what)?);
-            in_scopes(b, name, &mut |b, n| {
-                b.param(n, dims.clone(), dtype, init.clone())
-            })
+            in_scopes(b, name, &mut |b, n| b.param(n, dims.clone(), dtype, init.clone()))
         }
         Layer::Scale { input, by } => {
             let x = get(&input)?;
@@ -558,12 +467,7 @@ fn build_layer(
             let out: Vec<&str> = out.iter().map(String::as_str).collect();
             in_scopes(b, name, &mut |b, _| b.einsum(&x, &y, &out))
         }
-        Layer::Reduce {
-            input,
-            kind,
-            dims,
-            ddof,
-        } => {
+        Layer::Reduce { input, kind, dims, ddof } => {
             let x = get(&input)?;
             let kind = match kind.as_str() {
                 "sum" => ReduceKind::Sum,
@@ -589,12 +493,7 @@ fn build_layer(
             let refs: Vec<&Tensor> = xs.iter().collect();
             in_scopes(b, name, &mut |b, _| b.concat(&refs, &dim))
         }
-        Layer::Slice {
-            input,
-            dim,
-            start,
-            len,
-        } => {
+        Layer::Slice { input, dim, start, len } => {
             let x = get(&input)?;
             in_scopes(b, name, &mut |b, _| b.slice(&x, &dim, start, len))
         }
@@ -611,38 +510,17 @@ fn build_layer(
             let (x, dims) = (get(&input)?, parse_dims(&dims, &what)?);
             in_scopes(b, name, &mut |b, _| b.broadcast_to(&x, dims.clone()))
         }
-        Layer::Gather {
-            input,
-            indices,
-            dim,
-        } => {
+        Layer::Gather { input, indices, dim } => {
             let (x, i) = (get(&input)?, get(&indices)?);
             in_scopes(b, name, &mut |b, _| b.gather(&x, &i, &dim))
         }
-        Layer::TopK {
-            input,
-            dim,
-            k,
-            largest,
-            out_dim,
-        } => {
+        Layer::TopK { input, dim, k, largest, out_dim } => {
             let x = get(&input)?;
             in_scopes(b, name, &mut |b, _| b.top_k(&x, &dim, k, largest, &out_dim))
         }
-        Layer::Sinusoidal {
-            input,
-            dim,
-            max_period,
-            order,
-            shift,
-        } => {
+        Layer::Sinusoidal { input, dim, max_period, order, shift } => {
             let (x, dim) = (get(&input)?, parse_dim(&dim, &what)?);
-            let op = Op::Sinusoidal {
-                dim,
-                max_period,
-                order,
-                shift,
-            };
+            let op = Op::Sinusoidal { dim, max_period, order, shift };
             in_scopes(b, name, &mut |b, _| b.apply(op.clone(), &[&x]))
         }
         Layer::StopGradient { input } => {

@@ -88,17 +88,11 @@ pub struct Dim {
 
 impl Dim {
     pub fn new(name: impl Into<String>, size: usize) -> Dim {
-        Dim {
-            name: name.into(),
-            size: Size::Known(size),
-        }
+        Dim { name: name.into(), size: Size::Known(size) }
     }
 
     pub fn sym(name: impl Into<String>, symbol: impl Into<String>) -> Dim {
-        Dim {
-            name: name.into(),
-            size: Size::Sym(symbol.into()),
-        }
+        Dim { name: name.into(), size: Size::Sym(symbol.into()) }
     }
 
     /// Parses `name:size`, `name:SYMBOL` or a bare `SYMBOL` (a dimension named after its symbol).
@@ -108,9 +102,7 @@ impl Dim {
             None => (s.trim(), s.trim()),
         };
         if name.is_empty() || size.is_empty() {
-            return Err(format!(
-                "bad dimension `{s}`: expected `name:size` or `name:SYMBOL`"
-            ));
+            return Err(format!("bad dimension `{s}`: expected `name:size` or `name:SYMBOL`"));
         }
         if !name.chars().all(|c| c.is_alphanumeric() || c == '_') {
             return Err(format!("bad dimension name `{name}` in `{s}`"));
@@ -118,15 +110,10 @@ impl Dim {
         let size = match size.parse::<usize>() {
             Ok(0) => return Err(format!("dimension `{s}` has size 0")),
             Ok(n) => Size::Known(n),
-            Err(_) if size.chars().all(|c| c.is_alphanumeric() || c == '_') => {
-                Size::Sym(size.to_string())
-            }
+            Err(_) if size.chars().all(|c| c.is_alphanumeric() || c == '_') => Size::Sym(size.to_string()),
             Err(_) => return Err(format!("bad dimension size `{size}` in `{s}`")),
         };
-        Ok(Dim {
-            name: name.to_string(),
-            size,
-        })
+        Ok(Dim { name: name.to_string(), size })
     }
 }
 
@@ -149,10 +136,7 @@ impl TensorType {
     }
 
     pub fn scalar(dtype: DType) -> TensorType {
-        TensorType {
-            dtype,
-            dims: vec![],
-        }
+        TensorType { dtype, dims: vec![] }
     }
 
     pub fn rank(&self) -> usize {
@@ -178,10 +162,7 @@ impl TensorType {
     }
 
     pub fn with_dtype(&self, dtype: DType) -> TensorType {
-        TensorType {
-            dtype,
-            dims: self.dims.clone(),
-        }
+        TensorType { dtype, dims: self.dims.clone() }
     }
 }
 
@@ -214,15 +195,9 @@ mod tests {
 
     #[test]
     fn displays_types() {
-        let t = TensorType::new(
-            DType::F32,
-            vec![Dim::sym("batch", "B"), Dim::new("feat", 3)],
-        );
+        let t = TensorType::new(DType::F32, vec![Dim::sym("batch", "B"), Dim::new("feat", 3)]);
         assert_eq!(t.to_string(), "[batch=B, feat=3] f32");
         assert_eq!(t.numel(), None);
-        assert_eq!(
-            TensorType::new(DType::I32, vec![Dim::new("a", 2), Dim::new("b", 5)]).numel(),
-            Some(10)
-        );
+        assert_eq!(TensorType::new(DType::I32, vec![Dim::new("a", 2), Dim::new("b", 5)]).numel(), Some(10));
     }
 }

@@ -46,46 +46,29 @@ pub fn report() -> Result<String> {
     Python::attach(|py| {
         let mut s = String::new();
         let sys = py.import("sys").py_context(py, "sys")?;
-        let version: String = sys
-            .getattr("version")
-            .and_then(|v| v.extract())
-            .py_context(py, "sys.version")?;
+        let version: String = sys.getattr("version").and_then(|v| v.extract()).py_context(py, "sys.version")?;
         let _ = writeln!(s, "afro {}", env!("CARGO_PKG_VERSION"));
         let host_name = match host() {
             Host::Embedded => "embedded in the afro binary",
             Host::Extension => "host Python (wheel)",
         };
-        let _ = writeln!(
-            s,
-            "python         {} ({host_name})",
-            version.split_whitespace().next().unwrap_or(&version)
-        );
+        let _ = writeln!(s, "python         {} ({host_name})", version.split_whitespace().next().unwrap_or(&version));
         let _ = writeln!(s, "environment    {}", env.prefix.display());
         let _ = writeln!(s, "afro home      {}", afro_home().display());
         let _ = writeln!(s, "\npackages");
-        let metadata = py
-            .import("importlib.metadata")
-            .py_context(py, "importlib.metadata")?;
+        let metadata = py.import("importlib.metadata").py_context(py, "importlib.metadata")?;
         for p in PACKAGES {
-            let v = metadata
-                .call_method1("version", (*p,))
-                .and_then(|v| v.extract::<String>());
+            let v = metadata.call_method1("version", (*p,)).and_then(|v| v.extract::<String>());
             let _ = writeln!(s, "  {p:<14} {}", v.unwrap_or_else(|_| "MISSING".into()));
         }
         let _ = writeln!(s, "\njax");
         match py.import("jax") {
             Ok(jax) => {
-                let backend: String = jax
-                    .call_method0("default_backend")
-                    .and_then(|b| b.extract())
-                    .unwrap_or_default();
+                let backend: String = jax.call_method0("default_backend").and_then(|b| b.extract()).unwrap_or_default();
                 let _ = writeln!(s, "  backend      {backend}");
                 if let Ok(devs) = jax.call_method0("devices") {
                     for d in devs.try_iter().into_iter().flatten().flatten() {
-                        let kind: String = d
-                            .getattr("device_kind")
-                            .and_then(|k| k.extract())
-                            .unwrap_or_default();
+                        let kind: String = d.getattr("device_kind").and_then(|k| k.extract()).unwrap_or_default();
                         let _ = writeln!(
                             s,
                             "  device       {} ({kind})",
@@ -94,10 +77,7 @@ pub fn report() -> Result<String> {
                     }
                 }
                 if backend == "cpu" {
-                    let _ = writeln!(
-                        s,
-                        "  note         no accelerator found: JAX runs on the CPU"
-                    );
+                    let _ = writeln!(s, "  note         no accelerator found: JAX runs on the CPU");
                 }
             }
             Err(e) => {
@@ -107,10 +87,7 @@ pub fn report() -> Result<String> {
         let _ = writeln!(s, "\nmujoco");
         match py.import("mujoco") {
             Ok(m) => {
-                let v: String = m
-                    .getattr("__version__")
-                    .and_then(|v| v.extract())
-                    .unwrap_or_default();
+                let v: String = m.getattr("__version__").and_then(|v| v.extract()).unwrap_or_default();
                 let _ = writeln!(s, "  version      {v}");
             }
             Err(e) => {

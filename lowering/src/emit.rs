@@ -16,10 +16,7 @@ pub enum Emit {
 }
 
 /// Symbol sizes: `overrides` first, then the model's example dims.
-pub fn resolve_dims(
-    g: &Graph,
-    overrides: &BTreeMap<String, usize>,
-) -> Result<BTreeMap<String, usize>> {
+pub fn resolve_dims(g: &Graph, overrides: &BTreeMap<String, usize>) -> Result<BTreeMap<String, usize>> {
     let mut out = g.example_dims.clone();
     out.extend(overrides.iter().map(|(k, v)| (k.clone(), *v)));
     for s in g.symbols() {
@@ -53,8 +50,7 @@ pub fn abstract_args<'py>(
     let jnp = py.import("jax.numpy")?;
     let sds = |ty: &TensorType| -> PyResult<Bound<'py, PyAny>> {
         let shape = PyTuple::new(py, concrete(ty, dims))?;
-        jax.getattr("ShapeDtypeStruct")?
-            .call1((shape, jnp.getattr(ty.dtype.numpy_name())?))
+        jax.getattr("ShapeDtypeStruct")?.call1((shape, jnp.getattr(ty.dtype.numpy_name())?))
     };
     let g = model.graph();
     let params = PyDict::new(py);
@@ -101,40 +97,26 @@ pub enum Emitted {
     Bytes { data: Vec<u8>, description: String },
 }
 
-pub fn emit(
-    py: Python<'_>,
-    model: &Model,
-    what: Emit,
-    dims: &BTreeMap<String, usize>,
-) -> Result<Emitted> {
+pub fn emit(py: Python<'_>, model: &Model, what: Emit, dims: &BTreeMap<String, usize>) -> Result<Emitted> {
     let dims = resolve_dims(model.graph(), dims)?;
     let run = || -> PyResult<Emitted> {
         let jax = py.import("jax")?;
         let (params, inputs) = abstract_args(py, model, &dims)?;
         // Graphs without random ops get no key, so the artifacts carry no unused argument.
-        let rng = if model.graph().uses_rng() {
-            Some(py.import("jax.random")?.call_method1("key", (0,))?)
-        } else {
-            None
-        };
+        let rng =
+            if model.graph().uses_rng() { Some(py.import("jax.random")?.call_method1("key", (0,))?) } else { None };
         let f = model.apply_fn.bind(py);
         match what {
             Emit::Jaxpr => {
                 let kw = PyDict::new(py);
                 kw.set_item("static_argnums", (3,))?;
                 let mk = jax.getattr("make_jaxpr")?.call((f,), Some(&kw))?;
-                Ok(Emitted::Text(
-                    mk.call1((params, inputs, rng, false))?.str()?.to_string(),
-                ))
+                Ok(Emitted::Text(mk.call1((params, inputs, rng, false))?.str()?.to_string()))
             }
             Emit::StableHlo => {
                 let kw = PyDict::new(py);
                 kw.set_item("train", false)?;
-                let lowered = model.apply_jit.bind(py).call_method(
-                    "lower",
-                    (params, inputs, rng),
-                    Some(&kw),
-                )?;
+                let lowered = model.apply_jit.bind(py).call_method("lower", (params, inputs, rng), Some(&kw))?;
                 Ok(Emitted::Text(lowered.call_method0("as_text")?.extract()?))
             }
             Emit::Export => {
@@ -142,14 +124,9 @@ pub fn emit(
                 let kw = PyDict::new(py);
                 kw.set_item("static_argnums", (3,))?;
                 let jitted = jax.getattr("jit")?.call((f,), Some(&kw))?;
-                let exp = export
-                    .getattr("export")?
-                    .call1((jitted,))?
-                    .call1((params, inputs, rng, false))?;
+                let exp = export.getattr("export")?.call1((jitted,))?.call1((params, inputs, rng, false))?;
                 let data: Vec<u8> =
-                    PyBytes::new(py, &exp.call_method0("serialize")?.extract::<Vec<u8>>()?)
-                        .as_bytes()
-                        .to_vec();
+                    PyBytes::new(py, &exp.call_method0("serialize")?.extract::<Vec<u8>>()?).as_bytes().to_vec();
                 let description = format!(
                     "jax.export artifact: platforms {}, {} inputs, {} outputs (load with jax.export.deserialize)",
                     exp.getattr("platforms")?.str()?,

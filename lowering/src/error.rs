@@ -21,11 +21,7 @@ pub type Result<T, E = LoweringError> = std::result::Result<T, E>;
 /// Renders a Python exception as `Type: message` plus the last traceback lines.
 pub fn describe(py: Python<'_>, err: &PyErr) -> String {
     let value = err.value(py);
-    let kind = value
-        .get_type()
-        .name()
-        .map(|n| n.to_string())
-        .unwrap_or_else(|_| "Exception".into());
+    let kind = value.get_type().name().map(|n| n.to_string()).unwrap_or_else(|_| "Exception".into());
     let msg = value.str().map(|s| s.to_string()).unwrap_or_default();
     let mut text = format!("{kind}: {msg}");
     if std::env::var_os("AFRO_TRACEBACK").is_some() {

@@ -21,21 +21,10 @@ pub struct LoweredGraph {
 }
 
 impl LoweredGraph {
-    pub fn new(
-        py: Python<'_>,
-        graph: Graph,
-        outputs: Option<&[&str]>,
-        opts: LowerOptions,
-    ) -> Result<Arc<Self>> {
+    pub fn new(py: Python<'_>, graph: Graph, outputs: Option<&[&str]>, opts: LowerOptions) -> Result<Arc<Self>> {
         let plan = Plan::new(&graph, outputs).map_err(LoweringError::Other)?;
         let jx = Jax::import(py).py_context(py, "importing jax and optax")?;
-        Ok(Arc::new(LoweredGraph {
-            graph,
-            plan,
-            opts,
-            jx,
-            traces: AtomicUsize::new(0),
-        }))
+        Ok(Arc::new(LoweredGraph { graph, plan, opts, jx, traces: AtomicUsize::new(0) }))
     }
 
     /// How many times the graph was walked, i.e. traced (eager calls count too).
@@ -75,13 +64,11 @@ impl LoweredGraph {
             // Results leave in f32 whatever the compute dtype.
             let f32 = self.jx.jnp.bind(py).getattr("float32")?;
             for (k, v) in out.iter() {
-                let is_float = self.jx.jnp.bind(py).call_method1(
-                    "issubdtype",
-                    (
-                        v.getattr("dtype")?,
-                        self.jx.jnp.bind(py).getattr("floating")?,
-                    ),
-                )?;
+                let is_float = self
+                    .jx
+                    .jnp
+                    .bind(py)
+                    .call_method1("issubdtype", (v.getattr("dtype")?, self.jx.jnp.bind(py).getattr("floating")?))?;
                 if is_float.extract::<bool>()? {
                     out.set_item(k, v.call_method1("astype", (&f32,))?)?;
                 }
@@ -155,27 +142,14 @@ pub struct InitFn {
 
 #[pymethods]
 impl InitFn {
-    fn __call__<'py>(
-        &self,
-        py: Python<'py>,
-        key: Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyDict>> {
+    fn __call__<'py>(&self, py: Python<'py>, key: Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
         let jx = &self.inner.jx;
         let out = PyDict::new(py);
         for (i, p) in self.inner.graph.params.iter().enumerate() {
-            let k = jx
-                .random
-                .bind(py)
-                .call_method1("fold_in", (&key, i as u64))?;
+            let k = jx.random.bind(py).call_method1("fold_in", (&key, i as u64))?;
             let shape: Vec<usize> =
-                p.ty.dims
-                    .iter()
-                    .map(|d| d.size.known().expect("params have known shapes"))
-                    .collect();
-            out.set_item(
-                &p.name,
-                init_param(py, jx, &k, &p.init, &shape, p.ty.dtype)?,
-            )?;
+                p.ty.dims.iter().map(|d| d.size.known().expect("params have known shapes")).collect();
+            out.set_item(&p.name, init_param(py, jx, &k, &p.init, &shape, p.ty.dtype)?)?;
         }
         Ok(out)
     }
@@ -205,17 +179,11 @@ impl TrainStepFn {
         batch: Bound<'py, PyAny>,
         rng: Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyTuple>> {
-        let res = self
-            .value_and_grad
-            .bind(py)
-            .call1((&params, batch, rng, true))?;
+        let res = self.value_and_grad.bind(py).call1((&params, batch, rng, true))?;
         let (loss_aux, grads): (Bound<'py, PyAny>, Bound<'py, PyAny>) = res.extract()?;
         let (loss, aux): (Bound<'py, PyAny>, Bound<'py, PyDict>) = loss_aux.extract()?;
         let optax = self.jx_optax.bind(py);
-        let upd = self
-            .tx
-            .bind(py)
-            .call_method1("update", (&grads, opt_state, &params))?;
+        let upd = self.tx.bind(py).call_method1("update", (&grads, opt_state, &params))?;
         let (updates, new_state): (Bound<'py, PyAny>, Bound<'py, PyAny>) = upd.extract()?;
         let new_params = optax.call_method1("apply_updates", (&params, updates))?;
         let metrics = PyDict::new(py);
@@ -249,9 +217,7 @@ impl EmaFn {
         momentum: Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let one_minus = momentum.neg()?.add(1.0)?;
-        self.optax
-            .bind(py)
-            .call_method1("incremental_update", (online, target, one_minus))
+        self.optax.bind(py).call_method1("incremental_update", (online, target, one_minus))
     }
 
     #[getter]
@@ -278,41 +244,18 @@ pub struct Model {
 
 impl Model {
     /// Lowers `graph` for `outputs` (all when `None`).
-    pub fn lower(
-        py: Python<'_>,
-        graph: Graph,
-        outputs: Option<&[&str]>,
-        opts: LowerOptions,
-    ) -> Result<Model> {
+    pub fn lower(py: Python<'_>, graph: Graph, outputs: Option<&[&str]>, opts: LowerOptions) -> Result<Model> {
         let lowered = LoweredGraph::new(py, graph, outputs, opts)?;
         let mk = || -> PyResult<(Py<GraphFn>, Py<PyAny>, Py<PyAny>)> {
-            let apply_fn = Py::new(
-                py,
-                GraphFn {
-                    inner: lowered.clone(),
-                    mode: Mode::Apply,
-                },
-            )?;
+            let apply_fn = Py::new(py, GraphFn { inner: lowered.clone(), mode: Mode::Apply })?;
             let kw = PyDict::new(py);
             kw.set_item("static_argnames", ("train",))?;
             let apply_jit = jit(py, apply_fn.clone_ref(py), Some(&kw))?.unbind();
-            let init_jit = jit(
-                py,
-                InitFn {
-                    inner: lowered.clone(),
-                },
-                None,
-            )?
-            .unbind();
+            let init_jit = jit(py, InitFn { inner: lowered.clone() }, None)?.unbind();
             Ok((apply_fn, apply_jit, init_jit))
         };
         let (apply_fn, apply_jit, init_jit) = mk().py_context(py, "building jitted functions")?;
-        Ok(Model {
-            lowered,
-            apply_fn,
-            apply_jit,
-            init_jit,
-        })
+        Ok(Model { lowered, apply_fn, apply_jit, init_jit })
     }
 
     pub fn graph(&self) -> &Graph {
@@ -326,11 +269,7 @@ impl Model {
     /// Fresh parameters from `jax.random.key(seed)`.
     pub fn init<'py>(&self, py: Python<'py>, seed: u64) -> PyResult<Bound<'py, PyDict>> {
         let key = py.import("jax.random")?.call_method1("key", (seed,))?;
-        Ok(self
-            .init_jit
-            .bind(py)
-            .call1((key,))?
-            .cast_into::<PyDict>()?)
+        Ok(self.init_jit.bind(py).call1((key,))?.cast_into::<PyDict>()?)
     }
 
     /// The jitted apply: `apply(params, inputs, rng=None, train=False)`.
@@ -345,21 +284,12 @@ impl Model {
         let kw = PyDict::new(py);
         kw.set_item("rng", rng)?;
         kw.set_item("train", train)?;
-        Ok(self
-            .apply_jit
-            .bind(py)
-            .call((params, inputs), Some(&kw))?
-            .cast_into::<PyDict>()?)
+        Ok(self.apply_jit.bind(py).call((params, inputs), Some(&kw))?.cast_into::<PyDict>()?)
     }
 }
 
-/// The loss as `f(params, batch, rng, train) -> (loss, aux)`; `aux` holds the graph's other outputs.
-pub fn loss_fn(
-    py: Python<'_>,
-    graph: Graph,
-    loss: &str,
-    opts: LowerOptions,
-) -> Result<Py<GraphFn>> {
+/// The loss as `f(params, batch, rng, train) -> (loss, aux)`; `aux` holds the graph's other scalar outputs.
+pub fn loss_fn(py: Python<'_>, graph: Graph, loss: &str, opts: LowerOptions) -> Result<Py<GraphFn>> {
     let ty = graph.output(loss).map(|id| graph.node(id).ty.clone());
     match ty {
         None => {
@@ -369,21 +299,21 @@ pub fn loss_fn(
             )))
         }
         Some(t) if t.rank() != 0 || !t.dtype.is_float() => {
-            return Err(LoweringError::Other(format!(
-                "loss output `{loss}` must be a float scalar, got {t}"
-            )))
+            return Err(LoweringError::Other(format!("loss output `{loss}` must be a float scalar, got {t}")))
         }
         _ => {}
     }
-    let lowered = LoweredGraph::new(py, graph, None, opts)?;
-    Py::new(
-        py,
-        GraphFn {
-            inner: lowered,
-            mode: Mode::Loss(loss.to_string()),
-        },
-    )
-    .py_context(py, "building the loss")
+    // The loss plus the graph's other scalar outputs (metrics); tensor outputs are not computed.
+    let scalars: Vec<String> = graph
+        .outputs
+        .iter()
+        .filter(|(n, id)| n != loss && graph.node(*id).ty.rank() == 0)
+        .map(|(n, _)| n.clone())
+        .collect();
+    let mut planned: Vec<&str> = vec![loss];
+    planned.extend(scalars.iter().map(String::as_str));
+    let lowered = LoweredGraph::new(py, graph, Some(&planned), opts)?;
+    Py::new(py, GraphFn { inner: lowered, mode: Mode::Loss(loss.to_string()) }).py_context(py, "building the loss")
 }
 
 /// A jitted train step with donated parameter and optimiser buffers, plus the optimiser for its state.
@@ -408,9 +338,7 @@ impl TrainStep {
             let tx = build_optimizer(py, optimizer)?;
             let kw = PyDict::new(py);
             kw.set_item("has_aux", true)?;
-            let vg = jax
-                .getattr("value_and_grad")?
-                .call((loss_fn.clone_ref(py),), Some(&kw))?;
+            let vg = jax.getattr("value_and_grad")?.call((loss_fn.clone_ref(py),), Some(&kw))?;
             let step = TrainStepFn {
                 value_and_grad: vg.unbind(),
                 tx: tx.clone().unbind(),
@@ -420,20 +348,12 @@ impl TrainStep {
             let kw = PyDict::new(py);
             kw.set_item("donate_argnums", (0, 1))?;
             let step_jit = jit(py, step, Some(&kw))?.unbind();
-            Ok(TrainStep {
-                loss: loss_fn.clone_ref(py),
-                tx: tx.unbind(),
-                step_jit,
-            })
+            Ok(TrainStep { loss: loss_fn.clone_ref(py), tx: tx.unbind(), step_jit })
         };
         build().py_context(py, "building the train step")
     }
 
-    pub fn init_state<'py>(
-        &self,
-        py: Python<'py>,
-        params: &Bound<'py, PyAny>,
-    ) -> PyResult<Bound<'py, PyAny>> {
+    pub fn init_state<'py>(&self, py: Python<'py>, params: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         self.tx.bind(py).call_method1("init", (params,))
     }
 
@@ -453,9 +373,7 @@ impl TrainStep {
 
 /// The jitted EMA update, `ema(target, online, momentum)`, donating `target`.
 pub fn ema_update(py: Python<'_>) -> PyResult<Py<PyAny>> {
-    let f = EmaFn {
-        optax: py.import("optax")?.unbind(),
-    };
+    let f = EmaFn { optax: py.import("optax")?.unbind() };
     let kw = PyDict::new(py);
     kw.set_item("donate_argnums", (0,))?;
     Ok(jit(py, f, Some(&kw))?.unbind())

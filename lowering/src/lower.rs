@@ -1,10 +1,7 @@
 //! IR -> JAX at trace time. `evaluate` walks the graph once per trace, calling jax.numpy / lax on the tracers
 //! it is given; after that the jit cache holds and no Rust runs per call.
 
-use afro_dsl::{
-    BinaryOp, DType, Dim, Graph, Init, Op, ReduceKind, SinCosOrder, Size, TensorType, UnaryOp,
-    ValueId,
-};
+use afro_dsl::{BinaryOp, DType, Dim, Graph, Init, Op, ReduceKind, SinCosOrder, Size, TensorType, UnaryOp, ValueId};
 use pyo3::exceptions::{PyKeyError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
@@ -42,9 +39,7 @@ pub struct LowerOptions {
 
 impl Default for LowerOptions {
     fn default() -> Self {
-        LowerOptions {
-            compute: DType::F32,
-        }
+        LowerOptions { compute: DType::F32 }
     }
 }
 
@@ -66,10 +61,7 @@ impl Plan {
                 .map(|n| {
                     g.output(n).map(|id| (n.to_string(), id)).ok_or_else(|| {
                         let known: Vec<&str> = g.outputs.iter().map(|(k, _)| k.as_str()).collect();
-                        format!(
-                            "model `{}` has no output `{n}` (outputs: {known:?})",
-                            g.name
-                        )
+                        format!("model `{}` has no output `{n}` (outputs: {known:?})", g.name)
                     })
                 })
                 .collect::<Result<_, _>>()?,
@@ -82,17 +74,8 @@ impl Plan {
                 stack.extend(g.node(id).inputs.iter().copied());
             }
         }
-        let inputs = g
-            .inputs
-            .iter()
-            .filter(|(_, id)| needed[id.0])
-            .map(|(n, _)| n.clone())
-            .collect();
-        Ok(Plan {
-            outputs: outs,
-            needed,
-            inputs,
-        })
+        let inputs = g.inputs.iter().filter(|(_, id)| needed[id.0]).map(|(n, _)| n.clone()).collect();
+        Ok(Plan { outputs: outs, needed, inputs })
     }
 }
 
@@ -141,10 +124,7 @@ impl Bindings {
         match &d.size {
             Size::Known(n) => Ok(*n),
             Size::Sym(s) => self.0.get(s).copied().ok_or_else(|| {
-                value_err(format!(
-                    "symbol {s} (dimension `{}`) is not bound by any input of this call",
-                    d.name
-                ))
+                value_err(format!("symbol {s} (dimension `{}`) is not bound by any input of this call", d.name))
             }),
         }
     }
@@ -199,10 +179,7 @@ impl<'py> Call<'_, 'py> {
                 self.graph.name
             )));
         };
-        self.jx
-            .random
-            .bind(self.py)
-            .call_method1("fold_in", (rng, node as u64))
+        self.jx.random.bind(self.py).call_method1("fold_in", (rng, node as u64))
     }
 
     /// Evaluates the planned outputs; returns a dict name -> array.
@@ -212,10 +189,7 @@ impl<'py> Call<'_, 'py> {
         for name in &self.plan.inputs {
             let ty = g.input_type(name).expect("planned input exists");
             let Some(x) = self.inputs.get_item(name)? else {
-                return Err(PyKeyError::new_err(format!(
-                    "model `{}` needs input `{name}` ({ty})",
-                    g.name
-                )));
+                return Err(PyKeyError::new_err(format!("model `{}` needs input `{name}` ({ty})", g.name)));
             };
             b.bind(&format!("input `{name}`"), ty, &shape_of(&x)?)?;
         }
@@ -224,25 +198,13 @@ impl<'py> Call<'_, 'py> {
             if !self.plan.needed[i] {
                 continue;
             }
-            let args: Vec<&Bound<'py, PyAny>> = node
-                .inputs
-                .iter()
-                .map(|v| vals[v.0].as_ref().expect("topological order"))
-                .collect();
-            let out = self
-                .lower_node(i, &node.op, &args, &node.ty, &b)
-                .map_err(|e| {
-                    let msg = e
-                        .value(self.py)
-                        .str()
-                        .map(|s| s.to_string())
-                        .unwrap_or_default();
-                    let ty = e.get_type(self.py);
-                    PyErr::from_type(
-                        ty,
-                        format!("in `{}` ({}): {msg}", node.path, node.op.kind()),
-                    )
-                })?;
+            let args: Vec<&Bound<'py, PyAny>> =
+                node.inputs.iter().map(|v| vals[v.0].as_ref().expect("topological order")).collect();
+            let out = self.lower_node(i, &node.op, &args, &node.ty, &b).map_err(|e| {
+                let msg = e.value(self.py).str().map(|s| s.to_string()).unwrap_or_default();
+                let ty = e.get_type(self.py);
+                PyErr::from_type(ty, format!("in `{}` ({}): {msg}", node.path, node.op.kind()))
+            })?;
             vals[i] = Some(out);
         }
         let out = PyDict::new(self.py);
@@ -262,12 +224,7 @@ impl<'py> Call<'_, 'py> {
     ) -> PyResult<Bound<'py, PyAny>> {
         let py = self.py;
         let axis = |t: &TensorType, name: &str| t.axis(name).expect("checked by inference");
-        let in_ty = |k: usize| {
-            &self
-                .graph
-                .node(self.graph.node(ValueId(index)).inputs[k])
-                .ty
-        };
+        let in_ty = |k: usize| &self.graph.node(self.graph.node(ValueId(index)).inputs[k]).ty;
         Ok(match op {
             Op::Input { name } => {
                 let x = self.inputs.get_item(name)?.expect("checked in evaluate");
@@ -276,28 +233,20 @@ impl<'py> Call<'_, 'py> {
                 let have = dtype_name(&x)?;
                 if have == want.numpy_name() {
                     x
-                } else if ty.dtype.is_float()
-                    && matches!(have.as_str(), "float32" | "bfloat16" | "float16")
-                {
+                } else if ty.dtype.is_float() && matches!(have.as_str(), "float32" | "bfloat16" | "float16") {
                     self.cast(&x, ty.dtype)?
                 } else {
-                    return Err(value_err(format!(
-                        "input `{name}`: expected dtype {want}, got {have}"
-                    )));
+                    return Err(value_err(format!("input `{name}`: expected dtype {want}, got {have}")));
                 }
             }
             Op::Param { name } => {
                 let Some(p) = self.params.get_item(name)? else {
-                    return Err(PyKeyError::new_err(format!(
-                        "missing parameter `{name}` ({ty})"
-                    )));
+                    return Err(PyKeyError::new_err(format!("missing parameter `{name}` ({ty})")));
                 };
                 let shape = shape_of(&p)?;
                 let want = b.shape(&ty.dims)?;
                 if shape != want {
-                    return Err(value_err(format!(
-                        "parameter `{name}`: expected {ty}, got shape {shape:?}"
-                    )));
+                    return Err(value_err(format!("parameter `{name}`: expected {ty}, got shape {shape:?}")));
                 }
                 if self.dt(ty.dtype) != ty.dtype {
                     self.cast(&p, ty.dtype)?
@@ -305,9 +254,7 @@ impl<'py> Call<'_, 'py> {
                     p
                 }
             }
-            Op::Scalar { value, dtype } => self
-                .jnp("asarray")?
-                .call1((*value, self.jnp_dtype(*dtype)?))?,
+            Op::Scalar { value, dtype } => self.jnp("asarray")?.call1((*value, self.jnp_dtype(*dtype)?))?,
             Op::Unary(u) => self.unary(*u, a[0])?,
             Op::Binary(op) => {
                 let f = match op {
@@ -332,8 +279,7 @@ impl<'py> Call<'_, 'py> {
                 let sx: String = x.dims.iter().map(|d| letter(&d.name)).collect();
                 let sy: String = y.dims.iter().map(|d| letter(&d.name)).collect();
                 let so: String = out.iter().map(|n| letter(n)).collect();
-                self.jnp("einsum")?
-                    .call1((format!("{sx},{sy}->{so}"), a[0], a[1]))?
+                self.jnp("einsum")?.call1((format!("{sx},{sy}->{so}"), a[0], a[1]))?
             }
             Op::Reduce { kind, dims } => {
                 let t = in_ty(0);
@@ -355,35 +301,23 @@ impl<'py> Call<'_, 'py> {
             Op::Softmax { dim } => {
                 let kw = PyDict::new(py);
                 kw.set_item("axis", axis(in_ty(0), dim))?;
-                self.jx
-                    .nn
-                    .bind(py)
-                    .getattr("softmax")?
-                    .call((a[0],), Some(&kw))?
+                self.jx.nn.bind(py).getattr("softmax")?.call((a[0],), Some(&kw))?
             }
             Op::LayerNorm { dim, eps, affine } => {
                 let t = in_ty(0);
                 let ax = axis(t, dim) as i64 - t.rank() as i64;
                 self.normalize(a, &[ax], *eps, *affine, &[ax], t.rank())?
             }
-            Op::GroupNorm {
-                groups,
-                eps,
-                affine,
-            } => {
+            Op::GroupNorm { groups, eps, affine } => {
                 let t = in_ty(0);
                 let shape = b.shape(&t.dims)?;
                 let r = shape.len();
                 let (c, l) = (shape[r - 2], shape[r - 1]);
                 let mut grouped = shape[..r - 2].to_vec();
                 grouped.extend([*groups, c / groups, l]);
-                let xg = self
-                    .jnp("reshape")?
-                    .call1((a[0], PyTuple::new(py, &grouped)?))?;
+                let xg = self.jnp("reshape")?.call1((a[0], PyTuple::new(py, &grouped)?))?;
                 let normed = self.normalize(&[&xg], &[-2, -1], *eps, false, &[], 0)?;
-                let x = self
-                    .jnp("reshape")?
-                    .call1((normed, PyTuple::new(py, &shape)?))?;
+                let x = self.jnp("reshape")?.call1((normed, PyTuple::new(py, &shape)?))?;
                 if *affine {
                     let scale = self.jnp("reshape")?.call1((a[1], (c, 1)))?;
                     let bias = self.jnp("reshape")?.call1((a[2], (c, 1)))?;
@@ -392,66 +326,38 @@ impl<'py> Call<'_, 'py> {
                     x
                 }
             }
-            Op::Conv1d {
-                stride,
-                padding,
-                dilation,
-                ..
-            } => self.conv(a, ty, b, *stride, (*padding, *padding), 1, *dilation, false)?,
-            Op::ConvTranspose1d {
-                stride,
-                padding,
-                output_padding,
-                dilation,
-                ..
-            } => {
+            Op::Conv1d { stride, padding, dilation, .. } => {
+                self.conv(a, ty, b, *stride, (*padding, *padding), 1, *dilation, false)?
+            }
+            Op::ConvTranspose1d { stride, padding, output_padding, dilation, .. } => {
                 let k = b.size(&in_ty(1).dims[2])?;
                 let edge = dilation * (k - 1);
                 // PyTorch's transposed conv = conv over the stride-dilated input with the flipped kernel.
                 let lo = edge as i64 - *padding as i64;
                 let hi = lo + *output_padding as i64;
                 if lo < 0 {
-                    return Err(value_err(format!(
-                        "padding {padding} exceeds dilation*(kernel-1) = {edge}"
-                    )));
+                    return Err(value_err(format!("padding {padding} exceeds dilation*(kernel-1) = {edge}")));
                 }
-                self.conv(
-                    a,
-                    ty,
-                    b,
-                    1,
-                    (lo as usize, hi as usize),
-                    *stride,
-                    *dilation,
-                    true,
-                )?
+                self.conv(a, ty, b, 1, (lo as usize, hi as usize), *stride, *dilation, true)?
             }
-            Op::Attention { heads, causal } => {
-                self.attention(a, in_ty(0), in_ty(1), in_ty(2), b, *heads, *causal)?
-            }
+            Op::Attention { heads, causal } => self.attention(a, in_ty(0), in_ty(1), in_ty(2), b, *heads, *causal)?,
             Op::Concat { dim } => {
                 let kw = PyDict::new(py);
                 kw.set_item("axis", axis(in_ty(0), dim))?;
-                self.jnp("concatenate")?
-                    .call((PyList::new(py, a)?,), Some(&kw))?
+                self.jnp("concatenate")?.call((PyList::new(py, a)?,), Some(&kw))?
             }
             Op::Slice { dim, start, len } => {
                 let kw = PyDict::new(py);
                 kw.set_item("axis", axis(in_ty(0), dim))?;
-                self.lax("slice_in_dim")?
-                    .call((a[0], *start, start + len), Some(&kw))?
+                self.lax("slice_in_dim")?.call((a[0], *start, start + len), Some(&kw))?
             }
-            Op::Reshape { dims } => self
-                .jnp("reshape")?
-                .call1((a[0], PyTuple::new(py, b.shape(dims)?)?))?,
+            Op::Reshape { dims } => self.jnp("reshape")?.call1((a[0], PyTuple::new(py, b.shape(dims)?)?))?,
             Op::Transpose { order } => {
                 let t = in_ty(0);
                 let perm = PyTuple::new(py, order.iter().map(|n| axis(t, n)))?;
                 self.jnp("transpose")?.call1((a[0], perm))?
             }
-            Op::BroadcastTo { dims } => self
-                .jnp("broadcast_to")?
-                .call1((a[0], PyTuple::new(py, b.shape(dims)?)?))?,
+            Op::BroadcastTo { dims } => self.jnp("broadcast_to")?.call1((a[0], PyTuple::new(py, b.shape(dims)?)?))?,
             Op::Gather { dim } => {
                 // data[(arange(P0)[:, None..], ..., idx)] -> P + I + S
                 let (data_t, idx_t) = (in_ty(0), in_ty(1));
@@ -463,17 +369,12 @@ impl<'py> Call<'_, 'py> {
                     let mut shape = vec![1usize; idx_rank];
                     shape[j] = n;
                     let ar = self.jnp("arange")?.call1((n,))?;
-                    index.push(
-                        self.jnp("reshape")?
-                            .call1((ar, PyTuple::new(py, &shape)?))?,
-                    );
+                    index.push(self.jnp("reshape")?.call1((ar, PyTuple::new(py, &shape)?))?);
                 }
                 index.push(a[1].clone());
                 a[0].get_item(PyTuple::new(py, index)?)?
             }
-            Op::TopK {
-                dim, k, largest, ..
-            } => {
+            Op::TopK { dim, k, largest, .. } => {
                 let ax = axis(in_ty(0), dim) as i64;
                 let moved = self.jnp("moveaxis")?.call1((a[0], ax, -1))?;
                 let scores = if *largest { moved } else { moved.neg()? };
@@ -482,12 +383,7 @@ impl<'py> Call<'_, 'py> {
                 let idx = self.jnp("moveaxis")?.call1((idx, -1, ax))?;
                 self.cast(&idx, DType::I32)?
             }
-            Op::Sinusoidal {
-                dim,
-                max_period,
-                order,
-                shift,
-            } => {
+            Op::Sinusoidal { dim, max_period, order, shift } => {
                 let half = b.size(dim)? / 2;
                 let f32 = self.jnp("float32")?;
                 let i = self.jnp("arange")?.call1((half, &f32))?;
@@ -496,52 +392,34 @@ impl<'py> Call<'_, 'py> {
                 let t = self.jnp("asarray")?.call1((a[0], &f32))?;
                 let t = self.jnp("expand_dims")?.call1((t, -1))?;
                 let args = t.mul(freqs)?;
-                let (s, c) = (
-                    self.jnp("sin")?.call1((&args,))?,
-                    self.jnp("cos")?.call1((&args,))?,
-                );
+                let (s, c) = (self.jnp("sin")?.call1((&args,))?, self.jnp("cos")?.call1((&args,))?);
                 let parts = match order {
                     SinCosOrder::CosSin => [c, s],
                     SinCosOrder::SinCos => [s, c],
                 };
                 let kw = PyDict::new(py);
                 kw.set_item("axis", -1)?;
-                let e = self
-                    .jnp("concatenate")?
-                    .call((PyList::new(py, parts)?,), Some(&kw))?;
+                let e = self.jnp("concatenate")?.call((PyList::new(py, parts)?,), Some(&kw))?;
                 self.cast(&e, ty.dtype)?
             }
             Op::StopGradient => self.lax("stop_gradient")?.call1((a[0],))?,
             Op::Cast { dtype } => self.cast(a[0], *dtype)?,
             Op::RandomNormal { dims, dtype } => {
                 let shape = PyTuple::new(py, b.shape(dims)?)?;
-                self.jx.random.bind(py).getattr("normal")?.call1((
-                    self.key(index)?,
-                    shape,
-                    self.jnp_dtype(*dtype)?,
-                ))?
+                self.jx.random.bind(py).getattr("normal")?.call1((self.key(index)?, shape, self.jnp_dtype(*dtype)?))?
             }
             Op::RandomInt { dims, low, high } => {
                 let shape = PyTuple::new(py, b.shape(dims)?)?;
                 let i32 = self.jnp("int32")?;
-                self.jx.random.bind(py).getattr("randint")?.call1((
-                    self.key(index)?,
-                    shape,
-                    *low,
-                    *high,
-                    i32,
-                ))?
+                self.jx.random.bind(py).getattr("randint")?.call1((self.key(index)?, shape, *low, *high, i32))?
             }
             Op::Dropout { rate } => {
                 if !self.train || *rate == 0.0 {
                     a[0].clone()
                 } else {
                     let shape = a[0].getattr("shape")?;
-                    let keep = self.jx.random.bind(py).getattr("bernoulli")?.call1((
-                        self.key(index)?,
-                        1.0 - rate,
-                        shape,
-                    ))?;
+                    let keep =
+                        self.jx.random.bind(py).getattr("bernoulli")?.call1((self.key(index)?, 1.0 - rate, shape))?;
                     let scaled = a[0].div(1.0 - rate)?;
                     let zero = self.jnp("zeros_like")?.call1((a[0],))?;
                     self.jnp("where")?.call1((keep, scaled, zero))?
@@ -596,9 +474,7 @@ impl<'py> Call<'_, 'py> {
         kw.set_item("keepdims", true)?;
         let mean = self.jnp("mean")?.call((&x32,), Some(&kw))?;
         let centered = x32.sub(&mean)?;
-        let var = self
-            .jnp("mean")?
-            .call((self.jnp("square")?.call1((&centered,))?,), Some(&kw))?;
+        let var = self.jnp("mean")?.call((self.jnp("square")?.call1((&centered,))?,), Some(&kw))?;
         let inv = self.lax("rsqrt")?.call1((var.add(eps)?,))?;
         let mut y = centered.mul(inv)?.call_method1("astype", (orig,))?;
         if affine {
@@ -606,12 +482,8 @@ impl<'py> Call<'_, 'py> {
             let ax = (param_axes[0] + rank as i64) as usize;
             let mut shape = vec![1i64; rank - ax];
             shape[0] = -1;
-            let s = self
-                .jnp("reshape")?
-                .call1((a[1], PyTuple::new(py, &shape)?))?;
-            let bias = self
-                .jnp("reshape")?
-                .call1((a[2], PyTuple::new(py, &shape)?))?;
+            let s = self.jnp("reshape")?.call1((a[1], PyTuple::new(py, &shape)?))?;
+            let bias = self.jnp("reshape")?.call1((a[2], PyTuple::new(py, &shape)?))?;
             y = y.mul(s)?.add(bias)?;
         }
         Ok(y)
@@ -635,9 +507,7 @@ impl<'py> Call<'_, 'py> {
         let r = xs.len();
         // lax wants exactly one batch dimension: fold the leading ones (or add one).
         let lead: usize = xs[..r - 2].iter().product();
-        let x3 = self
-            .jnp("reshape")?
-            .call1((x, (lead, xs[r - 2], xs[r - 1])))?;
+        let x3 = self.jnp("reshape")?.call1((x, (lead, xs[r - 2], xs[r - 1])))?;
         let w = if transpose {
             let flipped = self.jnp("flip")?.call1((a[1], 2))?;
             self.jnp("transpose")?.call1((flipped, (1, 0, 2)))?
@@ -654,8 +524,7 @@ impl<'py> Call<'_, 'py> {
         if let Some(bias) = a.get(2) {
             y = y.add(self.jnp("reshape")?.call1((*bias, (-1, 1)))?)?;
         }
-        self.jnp("reshape")?
-            .call1((y, PyTuple::new(py, b.shape(&out_ty.dims)?)?))
+        self.jnp("reshape")?.call1((y, PyTuple::new(py, b.shape(&out_ty.dims)?)?))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -681,26 +550,15 @@ impl<'py> Call<'_, 'py> {
         let logits = self.jnp("einsum")?.call1(("...qhd,...khd->...hqk", q, k))?;
         let mut logits = logits.mul(1.0 / (head_dim as f64).sqrt())?;
         if causal {
-            let (tq, tk) = (
-                b.size(&qt.dims[qt.rank() - 2])?,
-                b.size(&kt.dims[kt.rank() - 2])?,
-            );
+            let (tq, tk) = (b.size(&qt.dims[qt.rank() - 2])?, b.size(&kt.dims[kt.rank() - 2])?);
             let ones = self.jnp("ones")?.call1(((tq, tk), self.jnp("bool_")?))?;
             let mask = self.jnp("tril")?.call1((ones,))?;
-            let neg = self
-                .jnp("finfo")?
-                .call1((logits.getattr("dtype")?,))?
-                .getattr("min")?;
+            let neg = self.jnp("finfo")?.call1((logits.getattr("dtype")?,))?.getattr("min")?;
             logits = self.jnp("where")?.call1((mask, logits, neg))?;
         }
         let kw = PyDict::new(py);
         kw.set_item("axis", -1)?;
-        let w = self
-            .jx
-            .nn
-            .bind(py)
-            .getattr("softmax")?
-            .call((logits,), Some(&kw))?;
+        let w = self.jx.nn.bind(py).getattr("softmax")?.call((logits,), Some(&kw))?;
         let o = self.jnp("einsum")?.call1(("...hqk,...khd->...qhd", w, v))?;
         let mut out = b.shape(&qt.dims)?;
         *out.last_mut().expect("rank") = b.size(vt.dims.last().expect("rank"))?;
@@ -725,18 +583,16 @@ pub fn init_param<'py>(
         let kw = PyDict::new(py);
         kw.set_item("minval", lo)?;
         kw.set_item("maxval", hi)?;
-        random
-            .getattr("uniform")?
-            .call((key, &shape, &dt), Some(&kw))
+        random.getattr("uniform")?.call((key, &shape, &dt), Some(&kw))
     };
     match init {
         Init::Zeros => jnp.call_method1("zeros", (&shape, &dt)),
         Init::Ones => jnp.call_method1("ones", (&shape, &dt)),
         Init::Constant { value } => jnp.call_method1("full", (&shape, *value, &dt)),
         Init::Normal { std } => random.call_method1("normal", (key, &shape, &dt))?.mul(*std),
-        Init::TruncatedNormal { std } => random
-            .call_method1("truncated_normal", (key, -2.0, 2.0, &shape, &dt))?
-            .mul(*std),
+        Init::TruncatedNormal { std } => {
+            random.call_method1("truncated_normal", (key, -2.0, 2.0, &shape, &dt))?.mul(*std)
+        }
         Init::Uniform { low, high } => uniform(*low, *high),
         Init::XavierUniform { fan_in, fan_out } => {
             let a = (6.0 / (*fan_in + *fan_out) as f64).sqrt();

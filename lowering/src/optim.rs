@@ -9,20 +9,14 @@ pub fn build_schedule<'py>(py: Python<'py>, spec: &OptimizerSpec) -> PyResult<Bo
     let optax = py.import("optax")?;
     match &spec.schedule {
         Schedule::Constant => optax.call_method1("constant_schedule", (spec.lr,)),
-        Schedule::WarmupCosine {
-            warmup_steps,
-            decay_steps,
-            end_value,
-        } => {
+        Schedule::WarmupCosine { warmup_steps, decay_steps, end_value } => {
             let kw = PyDict::new(py);
             kw.set_item("init_value", 0.0)?;
             kw.set_item("peak_value", spec.lr)?;
             kw.set_item("warmup_steps", *warmup_steps)?;
             kw.set_item("decay_steps", *decay_steps)?;
             kw.set_item("end_value", *end_value)?;
-            optax
-                .getattr("warmup_cosine_decay_schedule")?
-                .call((), Some(&kw))
+            optax.getattr("warmup_cosine_decay_schedule")?.call((), Some(&kw))
         }
     }
 }
@@ -39,9 +33,6 @@ pub fn build_optimizer<'py>(py: Python<'py>, spec: &OptimizerSpec) -> PyResult<B
     let adamw = optax.getattr("adamw")?.call((), Some(&kw))?;
     match spec.clip_grad_norm {
         None => Ok(adamw),
-        Some(c) => optax.call_method1(
-            "chain",
-            (optax.call_method1("clip_by_global_norm", (c,))?, adamw),
-        ),
+        Some(c) => optax.call_method1("chain", (optax.call_method1("clip_by_global_norm", (c,))?, adamw)),
     }
 }

@@ -3,9 +3,7 @@
 
 use crate::emit::{emit, Emit, Emitted};
 use crate::error::LoweringError;
-use crate::functions::{
-    ema_update as ema_jit, loss_fn, EmaFn, GraphFn, InitFn, Model, TrainStep, TrainStepFn,
-};
+use crate::functions::{ema_update as ema_jit, loss_fn, EmaFn, GraphFn, InitFn, Model, TrainStep, TrainStepFn};
 use crate::lower::LowerOptions;
 use crate::optim::build_optimizer;
 use afro_dsl::{load_model_file, parse_model, DType, ModelSpec, OptimizerSpec};
@@ -34,25 +32,17 @@ fn load(spec: &str) -> PyResult<ModelSpec> {
 fn compute(s: &str) -> PyResult<LowerOptions> {
     match DType::parse(s) {
         Some(d) if d.is_float() => Ok(LowerOptions { compute: d }),
-        _ => Err(PyValueError::new_err(format!(
-            "compute dtype must be f32, bf16 or f16, got `{s}`"
-        ))),
+        _ => Err(PyValueError::new_err(format!("compute dtype must be f32, bf16 or f16, got `{s}`"))),
     }
 }
 
-fn parse_optimizer(
-    toml_text: Option<&str>,
-    fallback: Option<OptimizerSpec>,
-) -> PyResult<OptimizerSpec> {
+fn parse_optimizer(toml_text: Option<&str>, fallback: Option<OptimizerSpec>) -> PyResult<OptimizerSpec> {
     let spec = match toml_text {
-        Some(t) => toml::from_str::<OptimizerSpec>(t)
-            .map_err(|e| PyValueError::new_err(format!("optimizer: {e}")))?,
-        None => fallback.ok_or_else(|| {
-            PyValueError::new_err("no optimizer: pass one or add [optimizer] to the model file")
-        })?,
+        Some(t) => toml::from_str::<OptimizerSpec>(t).map_err(|e| PyValueError::new_err(format!("optimizer: {e}")))?,
+        None => fallback
+            .ok_or_else(|| PyValueError::new_err("no optimizer: pass one or add [optimizer] to the model file"))?,
     };
-    spec.validate()
-        .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    spec.validate().map_err(|e| PyValueError::new_err(e.to_string()))?;
     Ok(spec)
 }
 
@@ -67,23 +57,10 @@ pub struct PyModel {
 impl PyModel {
     #[new]
     #[pyo3(signature = (spec, outputs=None, compute="f32"))]
-    fn new(
-        py: Python<'_>,
-        spec: &str,
-        outputs: Option<Vec<String>>,
-        compute: &str,
-    ) -> PyResult<PyModel> {
+    fn new(py: Python<'_>, spec: &str, outputs: Option<Vec<String>>, compute: &str) -> PyResult<PyModel> {
         let spec = load(spec)?;
-        let names: Option<Vec<&str>> = outputs
-            .as_ref()
-            .map(|o| o.iter().map(String::as_str).collect());
-        let model = Model::lower(
-            py,
-            spec.graph.clone(),
-            names.as_deref(),
-            self::compute(compute)?,
-        )
-        .map_err(to_py)?;
+        let names: Option<Vec<&str>> = outputs.as_ref().map(|o| o.iter().map(String::as_str).collect());
+        let model = Model::lower(py, spec.graph.clone(), names.as_deref(), self::compute(compute)?).map_err(to_py)?;
         Ok(PyModel { model, spec })
     }
 
@@ -125,21 +102,9 @@ impl PyModel {
     /// `(step, tx)`: the jitted, buffer-donating `step(params, opt_state, batch, rng)` and its optax optimiser.
     /// `optimizer` is TOML text of an [optimizer] table (default: the model file's).
     #[pyo3(signature = (loss="loss", optimizer=None))]
-    fn train_step<'py>(
-        &self,
-        py: Python<'py>,
-        loss: &str,
-        optimizer: Option<&str>,
-    ) -> PyResult<Bound<'py, PyTuple>> {
+    fn train_step<'py>(&self, py: Python<'py>, loss: &str, optimizer: Option<&str>) -> PyResult<Bound<'py, PyTuple>> {
         let opt = parse_optimizer(optimizer, self.spec.optimizer.clone())?;
-        let step = TrainStep::new(
-            py,
-            self.spec.graph.clone(),
-            loss,
-            &opt,
-            self.model.lowered.opts,
-        )
-        .map_err(to_py)?;
+        let step = TrainStep::new(py, self.spec.graph.clone(), loss, &opt, self.model.lowered.opts).map_err(to_py)?;
         PyTuple::new(py, [step.step_jit.into_any(), step.tx.into_any()])
     }
 
@@ -150,11 +115,7 @@ impl PyModel {
             .params
             .iter()
             .map(|p| {
-                (
-                    p.name.clone(),
-                    p.ty.dims.iter().filter_map(|d| d.size.known()).collect(),
-                    format!("{:?}", p.init),
-                )
+                (p.name.clone(), p.ty.dims.iter().filter_map(|d| d.size.known()).collect(), format!("{:?}", p.init))
             })
             .collect()
     }
@@ -176,27 +137,18 @@ impl PyModel {
 
     /// `"jaxpr"` or `"stablehlo"` text, or `"export"` bytes, at the given symbol sizes.
     #[pyo3(signature = (kind, dims=None))]
-    fn emit(
-        &self,
-        py: Python<'_>,
-        kind: &str,
-        dims: Option<BTreeMap<String, usize>>,
-    ) -> PyResult<Py<PyAny>> {
+    fn emit(&self, py: Python<'_>, kind: &str, dims: Option<BTreeMap<String, usize>>) -> PyResult<Py<PyAny>> {
         let what = match kind {
             "jaxpr" => Emit::Jaxpr,
             "stablehlo" => Emit::StableHlo,
             "export" => Emit::Export,
             other => {
-                return Err(PyValueError::new_err(format!(
-                    "unknown emit kind `{other}` (jaxpr, stablehlo, export)"
-                )))
+                return Err(PyValueError::new_err(format!("unknown emit kind `{other}` (jaxpr, stablehlo, export)")))
             }
         };
         match emit(py, &self.model, what, &dims.unwrap_or_default()).map_err(to_py)? {
             Emitted::Text(t) => Ok(t.into_pyobject(py)?.into_any().unbind()),
-            Emitted::Bytes { data, .. } => {
-                Ok(pyo3::types::PyBytes::new(py, &data).into_any().unbind())
-            }
+            Emitted::Bytes { data, .. } => Ok(pyo3::types::PyBytes::new(py, &data).into_any().unbind()),
         }
     }
 }

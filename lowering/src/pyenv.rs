@@ -51,18 +51,13 @@ pub fn afro_home() -> PathBuf {
     if let Some(x) = std::env::var_os("XDG_CACHE_HOME") {
         return PathBuf::from(x).join("afro");
     }
-    let home = std::env::var_os("HOME")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("/tmp"));
+    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/tmp"));
     home.join(".cache").join("afro")
 }
 
 /// The interpreter PyO3 linked against when this binary was built.
 pub fn build_python() -> (&'static str, &'static str) {
-    (
-        option_env!("AFRO_BUILD_PYTHON").unwrap_or("python3"),
-        env!("AFRO_BUILD_PYTHON_VERSION"),
-    )
+    (option_env!("AFRO_BUILD_PYTHON").unwrap_or("python3"), env!("AFRO_BUILD_PYTHON_VERSION"))
 }
 
 /// The venv the embedded interpreter uses: `$AFRO_VENV`, else one per (Python version, lock file).
@@ -81,22 +76,15 @@ pub fn venv_dir() -> PathBuf {
 
 fn site_packages(venv: &Path) -> PathBuf {
     let (_, version) = build_python();
-    venv.join("lib")
-        .join(format!("python{version}"))
-        .join("site-packages")
+    venv.join("lib").join(format!("python{version}")).join("site-packages")
 }
 
 fn compile_cache_dir() -> PathBuf {
-    std::env::var_os("JAX_COMPILATION_CACHE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| afro_home().join("jax-cache"))
+    std::env::var_os("JAX_COMPILATION_CACHE_DIR").map(PathBuf::from).unwrap_or_else(|| afro_home().join("jax-cache"))
 }
 
 fn requirement_count() -> usize {
-    REQUIREMENTS_LOCK
-        .lines()
-        .filter(|l| l.contains("=="))
-        .count()
+    REQUIREMENTS_LOCK.lines().filter(|l| l.contains("==")).count()
 }
 
 /// Creates the venv if it is missing or was left half-built. Safe against concurrent callers (file lock).
@@ -122,8 +110,7 @@ pub fn ensure_venv(quiet: bool) -> Result<PathBuf> {
     let lock_path = venv.with_extension("lock");
     let lock = std::fs::File::create(&lock_path)
         .map_err(|e| LoweringError::Env(format!("cannot create {}: {e}", lock_path.display())))?;
-    lock.lock()
-        .map_err(|e| LoweringError::Env(format!("cannot lock {}: {e}", lock_path.display())))?;
+    lock.lock().map_err(|e| LoweringError::Env(format!("cannot lock {}: {e}", lock_path.display())))?;
     if venv.join(READY_MARKER).exists() {
         return Ok(venv); // another process finished it while we waited
     }
@@ -135,37 +122,24 @@ fn create_venv(venv: &Path, quiet: bool) -> Result<()> {
     let (python, version) = build_python();
     let env_err = |m: String| LoweringError::Env(m);
     if venv.exists() {
-        std::fs::remove_dir_all(venv)
-            .map_err(|e| env_err(format!("cannot clear {}: {e}", venv.display())))?;
+        std::fs::remove_dir_all(venv).map_err(|e| env_err(format!("cannot clear {}: {e}", venv.display())))?;
     }
     let total = requirement_count() as u64;
-    let bar = if quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total + 2)
-    };
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(total + 2) };
     bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} Python env [{bar:30}] {pos}/{len} {msg} ({elapsed})",
-        )
-        .unwrap()
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{spinner} Python env [{bar:30}] {pos}/{len} {msg} ({elapsed})")
+            .unwrap()
+            .progress_chars("=> "),
     );
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
-    bar.set_message(format!(
-        "creating venv with {python} ({version}) at {}",
-        venv.display()
-    ));
+    bar.set_message(format!("creating venv with {python} ({version}) at {}", venv.display()));
     let status = Command::new(python)
         .args(["-m", "venv"])
         .arg(venv)
         .status()
         .map_err(|e| env_err(format!("cannot run {python} to create the venv: {e}")))?;
     if !status.success() {
-        return Err(env_err(format!(
-            "`{python} -m venv {}` failed ({status})",
-            venv.display()
-        )));
+        return Err(env_err(format!("`{python} -m venv {}` failed ({status})", venv.display())));
     }
     bar.inc(1);
     let lock_file = venv.join("requirements.lock");
@@ -173,16 +147,7 @@ fn create_venv(venv: &Path, quiet: bool) -> Result<()> {
         .map_err(|e| env_err(format!("cannot write {}: {e}", lock_file.display())))?;
     bar.set_message("installing pinned packages");
     let mut child = Command::new(venv.join("bin").join("python"))
-        .args([
-            "-m",
-            "pip",
-            "install",
-            "--no-deps",
-            "--disable-pip-version-check",
-            "--progress-bar",
-            "off",
-            "-r",
-        ])
+        .args(["-m", "pip", "install", "--no-deps", "--disable-pip-version-check", "--progress-bar", "off", "-r"])
         .arg(&lock_file)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -191,19 +156,13 @@ fn create_venv(venv: &Path, quiet: bool) -> Result<()> {
     let stderr = child.stderr.take().expect("piped");
     let err_thread = std::thread::spawn(move || {
         let mut text = String::new();
-        for line in BufReader::new(stderr)
-            .lines()
-            .map_while(std::result::Result::ok)
-        {
+        for line in BufReader::new(stderr).lines().map_while(std::result::Result::ok) {
             text.push_str(&line);
             text.push('\n');
         }
         text
     });
-    for line in BufReader::new(child.stdout.take().expect("piped"))
-        .lines()
-        .map_while(std::result::Result::ok)
-    {
+    for line in BufReader::new(child.stdout.take().expect("piped")).lines().map_while(std::result::Result::ok) {
         if let Some(rest) = line.trim().strip_prefix("Collecting ") {
             bar.inc(1);
             bar.set_message(rest.split_whitespace().next().unwrap_or("").to_string());
@@ -211,9 +170,7 @@ fn create_venv(venv: &Path, quiet: bool) -> Result<()> {
             bar.set_message("installing");
         }
     }
-    let status = child
-        .wait()
-        .map_err(|e| env_err(format!("pip did not finish: {e}")))?;
+    let status = child.wait().map_err(|e| env_err(format!("pip did not finish: {e}")))?;
     let stderr_text = err_thread.join().unwrap_or_default();
     if !status.success() {
         bar.abandon_with_message("failed");
@@ -243,10 +200,7 @@ pub fn host() -> Host {
 
 /// Makes sure an interpreter with the project's packages is running; idempotent and thread-safe.
 pub fn start_python() -> Result<PythonEnv> {
-    STARTED
-        .get_or_init(|| start_inner().map_err(|e| e.to_string()))
-        .clone()
-        .map_err(LoweringError::Env)
+    STARTED.get_or_init(|| start_inner().map_err(|e| e.to_string())).clone().map_err(LoweringError::Env)
 }
 
 fn start_inner() -> Result<PythonEnv> {
@@ -279,20 +233,14 @@ fn start_inner() -> Result<PythonEnv> {
                     .filter(|p| !p.contains("site-packages"))
                     .collect();
                 sys.setattr("path", PyList::new(py, kept)?)?;
-                py.import("site")?
-                    .call_method1("addsitedir", (site.to_string_lossy().to_string(),))?;
+                py.import("site")?.call_method1("addsitedir", (site.to_string_lossy().to_string(),))?;
                 let exe = venv.join("bin").join("python");
                 sys.setattr("executable", exe.to_string_lossy().to_string())?;
                 sys.setattr("argv", PyList::new(py, ["afro"])?)?;
                 enable_compile_cache(py, &cache)
             })
             .map_err(|e| Python::attach(|py| LoweringError::from_py(py, e)))?;
-            Ok(PythonEnv {
-                host: Host::Embedded,
-                prefix: venv,
-                site_packages: Some(site),
-                compile_cache: cache,
-            })
+            Ok(PythonEnv { host: Host::Embedded, prefix: venv, site_packages: Some(site), compile_cache: cache })
         }
     }
 }
@@ -307,13 +255,7 @@ fn enable_compile_cache(py: Python<'_>, dir: &Path) -> PyResult<()> {
     let current: Option<String> = config.getattr("jax_compilation_cache_dir")?.extract()?;
     if current.is_none() {
         let _ = std::fs::create_dir_all(dir);
-        config.call_method1(
-            "update",
-            (
-                "jax_compilation_cache_dir",
-                dir.to_string_lossy().to_string(),
-            ),
-        )?;
+        config.call_method1("update", ("jax_compilation_cache_dir", dir.to_string_lossy().to_string()))?;
     }
     Ok(())
 }

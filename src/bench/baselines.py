@@ -26,9 +26,11 @@ def mlp_loss(params, batch):
 
 
 def _layer_norm(x, eps):
-    mean = x.mean(-1, keepdims=True)
-    var = ((x - mean) ** 2).mean(-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps)
+    # Statistics in f32 whatever the compute dtype, as in the lowering.
+    x32 = x.astype(jnp.float32)
+    mean = x32.mean(-1, keepdims=True)
+    var = ((x32 - mean) ** 2).mean(-1, keepdims=True)
+    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
 
 
 def dit_block_apply(params, x, c, heads):
@@ -52,19 +54,34 @@ def dit_block_loss(params, batch, heads):
     return jnp.mean((y - batch["target"]) ** 2)
 
 
-def make_forward(case, heads):
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def _mixed(f, dtype):
+    """f run in `dtype` (parameters and inputs cast at entry), results back in f32: the usual mixed precision."""
+    if dtype == "float32":
+        return f
+    return lambda params, inputs: _cast(f(_cast(params, dtype), _cast(inputs, dtype)), jnp.float32)
+
+
+def make_forward(case, heads, dtype="float32"):
     if case == "mlp":
-        return jax.jit(lambda params, inputs: {"pred": mlp_apply(params, inputs["x"])})
-    return jax.jit(lambda params, inputs: {"y": dit_block_apply(params, inputs["x"], inputs["c"], heads)})
+        f = lambda params, inputs: {"pred": mlp_apply(params, inputs["x"])}
+    else:
+        f = lambda params, inputs: {"y": dit_block_apply(params, inputs["x"], inputs["c"], heads)}
+    return jax.jit(_mixed(f, dtype))
 
 
-def make_train_step(case, heads, tx):
+def make_train_step(case, heads, tx, dtype="float32"):
     loss_fn = mlp_loss if case == "mlp" else (lambda p, b: dit_block_loss(p, b, heads))
+    loss_fn = _mixed(loss_fn, dtype)
 
     def step(params, opt_state, batch, rng):
         loss, grads = jax.value_and_grad(loss_fn)(params, batch)
         updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, {"loss": loss}
+        # The same metrics as the lowered step, so both sides do the same work.
+        return optax.apply_updates(params, updates), opt_state, {"loss": loss, "grad_norm": optax.global_norm(grads)}
 
     return jax.jit(step, donate_argnums=(0, 1))
 

@@ -84,12 +84,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let optimizer = OptimizerSpec::afro_default(10_000, 5);
     with_python(|py| {
         let code = CString::new(BASELINES)?;
-        let base = PyModule::from_code(
-            py,
-            &code,
-            c"afro_bench_baselines.py",
-            c"afro_bench_baselines",
-        )?;
+        let base = PyModule::from_code(py, &code, c"afro_bench_baselines.py", c"afro_bench_baselines")?;
         let jax = py.import("jax")?;
         let device = jax.call_method0("devices")?.get_item(0)?;
         let device_kind: String = device.getattr("device_kind")?.extract()?;
@@ -98,40 +93,26 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "afro bench lowering on {backend} ({device_kind}), compute {:?}, {} rounds x {} iters",
             a.compute.compute, a.rounds, a.iters
         );
+        let dtype = a.compute.compute.numpy_name();
         let mut rows = vec![];
         for case in &cases {
             let dims = BTreeMap::from([("B".to_string(), case.batch)]);
             // forward
-            let model = Model::lower(
-                py,
-                case.graph.clone(),
-                Some(&[case.forward_output]),
-                a.compute,
-            )?;
+            let model = Model::lower(py, case.graph.clone(), Some(&[case.forward_output]), a.compute)?;
             let params = model.init(py, 0)?;
             let inputs = example_inputs(py, &model, &dims, 1)?;
-            let direct = base.call_method1("make_forward", (case.baseline, heads))?;
+            let direct = base.call_method1("make_forward", (case.baseline, heads, dtype))?;
             let lowered = model.apply_jit.bind(py);
-            let out_l = lowered
-                .call1((&params, &inputs))?
-                .get_item(case.forward_output)?;
-            let out_d = direct
-                .call1((&params, &inputs))?
-                .get_item(case.forward_output)?;
+            let out_l = lowered.call1((&params, &inputs))?.get_item(case.forward_output)?;
+            let out_d = direct.call1((&params, &inputs))?.get_item(case.forward_output)?;
             let diff: f64 = py
                 .import("jax.numpy")?
                 .call_method1("max", (out_l.sub(&out_d)?.call_method0("__abs__")?,))?
                 .extract()?;
             let (mut tl, mut td) = (vec![], vec![]);
             for _ in 0..a.rounds {
-                tl.push(
-                    base.call_method1("time_forward", (lowered, &params, &inputs, a.iters))?
-                        .extract::<f64>()?,
-                );
-                td.push(
-                    base.call_method1("time_forward", (&direct, &params, &inputs, a.iters))?
-                        .extract::<f64>()?,
-                );
+                tl.push(base.call_method1("time_forward", (lowered, &params, &inputs, a.iters))?.extract::<f64>()?);
+                td.push(base.call_method1("time_forward", (&direct, &params, &inputs, a.iters))?.extract::<f64>()?);
             }
             rows.push(Row {
                 case: case.name.clone(),
@@ -147,7 +128,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let loss_model = Model::lower(py, case.graph.clone(), Some(&["loss"]), a.compute)?;
             let batch = example_inputs(py, &loss_model, &dims, 2)?;
             let tx = build_optimizer(py, &optimizer)?;
-            let direct_step = base.call_method1("make_train_step", (case.baseline, heads, &tx))?;
+            let direct_step = base.call_method1("make_train_step", (case.baseline, heads, &tx, dtype))?;
             let rng = py.import("jax.random")?.call_method1("key", (0,))?;
             let mut pl = base.call_method1("copy_tree", (&params,))?;
             let mut sl = step.init_state(py, &pl)?;
@@ -174,16 +155,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             let (mut tl, mut td) = (vec![], vec![]);
             for _ in 0..a.rounds {
                 let r: (f64, Bound<'_, PyAny>, Bound<'_, PyAny>) = base
-                    .call_method1(
-                        "time_step",
-                        (step.step_jit.bind(py), pl, sl, &batch, &rng, a.iters),
-                    )?
+                    .call_method1("time_step", (step.step_jit.bind(py), pl, sl, &batch, &rng, a.iters))?
                     .extract()?;
                 tl.push(r.0);
                 (pl, sl) = (r.1, r.2);
-                let r: (f64, Bound<'_, PyAny>, Bound<'_, PyAny>) = base
-                    .call_method1("time_step", (&direct_step, pd, sd, &batch, &rng, a.iters))?
-                    .extract()?;
+                let r: (f64, Bound<'_, PyAny>, Bound<'_, PyAny>) =
+                    base.call_method1("time_step", (&direct_step, pd, sd, &batch, &rng, a.iters))?.extract()?;
                 td.push(r.0);
                 (pd, sd) = (r.1, r.2);
             }
@@ -210,7 +187,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 r.max_abs_diff
             );
         }
-        println!("\nratio = lowered / direct (1.000 = same speed); diff: forward outputs, or first-step loss for train_step");
+        println!(
+            "\nratio = lowered / direct (1.000 = same speed); diff: forward outputs, or first-step loss for train_step"
+        );
         if let Some(path) = &a.json {
             let items: Vec<String> = rows
                 .iter()

@@ -54,12 +54,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     with_python(|py| {
         let outs: Vec<&str> = a.outputs.iter().map(String::as_str).collect();
-        let model = Model::lower(
-            py,
-            spec.graph,
-            (!outs.is_empty()).then_some(&outs[..]),
-            a.compute,
-        )?;
+        let model = Model::lower(py, spec.graph, (!outs.is_empty()).then_some(&outs[..]), a.compute)?;
         match emit(py, &model, what, &dims_map(&a.dims))? {
             Emitted::Text(t) => write(&a.out, t.as_bytes()),
             Emitted::Bytes { data, description } => {
@@ -81,10 +76,8 @@ fn write(out: &Option<PathBuf>, data: &[u8]) -> anyhow::Result<()> {
         }
         Some(p) => {
             let tmp = p.with_extension("partial");
-            std::fs::write(&tmp, data)
-                .with_context(|| format!("cannot write {}", tmp.display()))?;
-            std::fs::rename(&tmp, p)
-                .with_context(|| format!("cannot move {} to {}", tmp.display(), p.display()))?;
+            std::fs::write(&tmp, data).with_context(|| format!("cannot write {}", tmp.display()))?;
+            std::fs::rename(&tmp, p).with_context(|| format!("cannot move {} to {}", tmp.display(), p.display()))?;
             eprintln!("wrote {}", p.display());
             Ok(())
         }

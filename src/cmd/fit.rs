@@ -16,9 +16,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 fn parse_pair(s: &str) -> Result<(String, String), String> {
-    let (a, b) = s
-        .split_once('=')
-        .ok_or_else(|| format!("`{s}`: expected INPUT=OUTPUT"))?;
+    let (a, b) = s.split_once('=').ok_or_else(|| format!("`{s}`: expected INPUT=OUTPUT"))?;
     Ok((a.trim().to_string(), b.trim().to_string()))
 }
 
@@ -49,19 +47,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let graph = spec.graph;
     for (input, output) in &a.target_from {
         if graph.input_type(input).is_none() {
-            anyhow::bail!(
-                "--target-from {input}={output}: model `{}` has no input `{input}`",
-                graph.name
-            );
+            anyhow::bail!("--target-from {input}={output}: model `{}` has no input `{input}`", graph.name);
         }
     }
     let optimizer = spec.optimizer.unwrap_or(OptimizerSpec {
         lr: 1e-3,
-        schedule: Schedule::WarmupCosine {
-            warmup_steps: 10,
-            decay_steps: a.steps.max(11),
-            end_value: 0.0,
-        },
+        schedule: Schedule::WarmupCosine { warmup_steps: 10, decay_steps: a.steps.max(11), end_value: 0.0 },
         ..OptimizerSpec::afro_default(a.steps.max(11), 10)
     });
     let dims = resolve_dims(&graph, &dims_map(&a.dims))?;
@@ -117,15 +108,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Ok((first, loss_of(&params)?, a.steps as f64 / secs))
         };
         let (first, last, rate) = run().py_context(py, "fit")?;
-        let backend: String = py
-            .import("jax")?
-            .call_method0("default_backend")?
-            .extract()?;
-        println!("model `{}` on {backend}: held-out {} {first:.5} -> {last:.5} after {} steps ({rate:.1} steps/s)", graph.name, a.loss, a.steps);
+        let backend: String = py.import("jax")?.call_method0("default_backend")?.extract()?;
+        println!(
+            "model `{}` on {backend}: held-out {} {first:.5} -> {last:.5} after {} steps ({rate:.1} steps/s)",
+            graph.name, a.loss, a.steps
+        );
         if last >= first {
-            anyhow::bail!(
-                "the loss did not fall ({first} -> {last}): check the optimizer settings"
-            );
+            anyhow::bail!("the loss did not fall ({first} -> {last}): check the optimizer settings");
         }
         Ok(())
     })

@@ -10,13 +10,8 @@ use std::collections::BTreeMap;
 
 /// Parses `--dim B=8` values.
 pub fn parse_dim_override(s: &str) -> Result<(String, usize), String> {
-    let (k, v) = s
-        .split_once('=')
-        .ok_or_else(|| format!("`{s}`: expected SYMBOL=SIZE"))?;
-    let n: usize = v
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{s}`: size `{v}` is not a positive integer"))?;
+    let (k, v) = s.split_once('=').ok_or_else(|| format!("`{s}`: expected SYMBOL=SIZE"))?;
+    let n: usize = v.trim().parse().map_err(|_| format!("`{s}`: size `{v}` is not a positive integer"))?;
     if n == 0 {
         return Err(format!("`{s}`: size must be at least 1"));
     }

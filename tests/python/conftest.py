@@ -1,0 +1,154 @@
+"""Shared helpers for the afro Python tests.
+
+`build(...)` turns a few layer tables (plain dicts) into a TOML model spec, lowers it with `afro.Model`,
+and returns `(model, params, inputs)` with *non-trivial* random parameter values (never the initialiser's
+zeros/ones) and random inputs of concrete sizes, so each op test can compare against its own reference.
+"""
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+
+import afro
+
+# CPU has no buffer donation; jax warns every time a donating function runs. That is expected here.
+warnings.filterwarnings("ignore", message=".*[Dd]onat.*")
+
+
+# ----------------------------------------------------------------------------------------------------
+# TOML rendering
+# ----------------------------------------------------------------------------------------------------
+
+
+def toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"cannot render {v} in TOML")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot render {type(v)} in TOML")
+
+
+def make_spec(layers, inputs, outputs, dims=None, name="t", extra="") -> str:
+    """TOML text of a model.
+
+    layers:  list of dicts, each with `name`, `op` and the op's fields.
+    inputs:  dict name -> list of dim strings, or name -> (list of dim strings, dtype).
+    outputs: dict output name -> value name (or a single value name, exported as `y`).
+    dims:    example sizes of the symbols ([dims] table).
+    """
+    if isinstance(outputs, str):
+        outputs = {"y": outputs}
+    lines = ["[model]", f"name = {toml_value(name)}"]
+    if dims:
+        lines.append("[dims]")
+        lines += [f"{k} = {v}" for k, v in dims.items()]
+    for iname, decl in inputs.items():
+        shape, dtype = (decl, "f32") if isinstance(decl, list) else decl
+        lines += ["[[input]]", f"name = {toml_value(iname)}", f"shape = {toml_value(shape)}",
+                  f"dtype = {toml_value(dtype)}"]
+    for layer in layers:
+        lines.append("[[layer]]")
+        lines += [f"{k} = {toml_value(v)}" for k, v in layer.items()]
+    lines.append("[outputs]")
+    lines += [f"{k} = {toml_value(v)}" for k, v in outputs.items()]
+    if extra:
+        lines.append(extra)
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------------
+# Concrete shapes and random values
+# ----------------------------------------------------------------------------------------------------
+
+
+def concrete_shape(dim_strings, sizes) -> tuple:
+    out = []
+    for s in dim_strings:
+        size = s.split(":", 1)[1] if ":" in s else s
+        out.append(int(size) if size.isdigit() else int(sizes[size]))
+    return tuple(out)
+
+
+def random_params(model, seed=0, scale=0.5) -> dict:
+    """Normal(0, scale) values for every parameter (float32), replacing the initialiser's values."""
+    rng = np.random.default_rng(10_000 + seed)
+    return {name: (scale * rng.standard_normal(shape)).astype(np.float32)
+            for name, shape, _ in model.param_specs()}
+
+
+class Built(NamedTuple):
+    model: afro.Model
+    params: dict
+    inputs: dict
+
+
+def build(layers, inputs, outputs, sizes=None, values=None, seed=0, param_scale=0.5, compute="f32",
+          model_outputs=None, dims=None, positive=(), extra="") -> Built:
+    """Lower a small spec and make (model, params, inputs).
+
+    sizes:  concrete sizes of the symbols used by the inputs (default B=2).
+    values: explicit input arrays (e.g. i32 indices), overriding the random ones.
+    positive: names of float inputs drawn from U(0.5, 2.0) (for log, sqrt, pow, ...).
+    """
+    sizes = {"B": 2, **(sizes or {})}
+    spec = make_spec(layers, inputs, outputs, dims=dims, extra=extra)
+    model = afro.Model(spec, outputs=model_outputs, compute=compute)
+    params = random_params(model, seed, param_scale)
+    rng = np.random.default_rng(seed)
+    xs = {}
+    for iname, decl in inputs.items():
+        shape, dtype = (decl, "f32") if isinstance(decl, list) else decl
+        cshape = concrete_shape(shape, sizes)
+        if values and iname in values:
+            xs[iname] = values[iname]
+        elif dtype == "i32":
+            xs[iname] = rng.integers(0, 3, size=cshape).astype(np.int32)
+        elif iname in positive:
+            xs[iname] = rng.uniform(0.5, 2.0, size=cshape).astype(np.float32)
+        else:
+            xs[iname] = rng.standard_normal(cshape).astype(np.float32)
+    return Built(model, params, xs)
+
+
+def one_layer(op, input_shape, out="y", sizes=None, values=None, **fields) -> Built:
+    """A model with one input `x` and one layer `y = op(x, **fields)`."""
+    layer = {"name": out, "op": op, "input": "x", **fields}
+    return build([layer], {"x": input_shape}, out, sizes=sizes, values=values)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Comparisons
+# ----------------------------------------------------------------------------------------------------
+
+
+def rel_err(a, b) -> float:
+    """max|a - b| / max(max|b|, 1e-6), computed in float64 (b is the reference)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    assert a.shape == b.shape, f"shape {a.shape} vs reference {b.shape}"
+    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-6)) if a.size else 0.0
+
+
+def assert_close(a, b, tol=1e-6, what=""):
+    err = rel_err(a, b)
+    assert err < tol, f"{what} relative error {err:.3g} >= {tol:g}"
+
+
+@pytest.fixture
+def spec_builder():
+    return build
