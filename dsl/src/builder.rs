@@ -93,6 +93,22 @@ impl ModelBuilder {
         self.push(Op::Scalar { value, dtype }, vec![], TensorType::scalar(dtype))
     }
 
+    /// A constant tensor; `values` are row-major and must fill `dims` exactly.
+    pub fn constant(&mut self, values: Vec<f64>, dims: Vec<Dim>, dtype: DType) -> Result<Tensor> {
+        let ty = TensorType::new(dtype, dims.clone());
+        match ty.numel() {
+            Some(n) if n == values.len() => {}
+            _ => {
+                return Err(SpecError::op(
+                    &self.path(),
+                    "constant",
+                    format!("{} values do not fill {ty} (sizes must be known)", values.len()),
+                ))
+            }
+        }
+        Ok(self.push(Op::Constant { values, dims, dtype }, vec![], ty))
+    }
+
     /// Adds any op; the result type comes from shape inference.
     pub fn apply(&mut self, op: Op, inputs: &[&Tensor]) -> Result<Tensor> {
         let types: Vec<&TensorType> = inputs.iter().map(|t| &t.ty).collect();

@@ -114,6 +114,12 @@ pub enum Op {
         value: f64,
         dtype: DType,
     },
+    /// A constant tensor (row-major `values`), e.g. a noise-schedule table or a mask.
+    Constant {
+        values: Vec<f64>,
+        dims: Vec<Dim>,
+        dtype: DType,
+    },
     Unary(UnaryOp),
     Binary(BinaryOp),
     /// `a[..., k] @ b[k, n] -> [..., n]`.

@@ -127,7 +127,7 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
     let cx = Ctx { path, op: op.kind(), inputs };
     let x = inputs.first().copied();
     match op {
-        Op::Input { .. } | Op::Param { .. } | Op::Scalar { .. } => {
+        Op::Input { .. } | Op::Param { .. } | Op::Scalar { .. } | Op::Constant { .. } => {
             cx.err("leaf ops are created by the builder, not inferred")
         }
         Op::Unary(_) | Op::StopGradient => {

@@ -161,13 +161,8 @@ impl ModelBuilder {
         self.scoped(name, |b| {
             let c_in = channels(b, x, "conv1d")?;
             let fan_in = known(b, &c_in, "conv1d")? * kernel;
-            let w = b.param(
-                "weight",
-                vec![out_channels.clone(), c_in, Dim::new("k", kernel)],
-                x.ty.dtype,
-                Init::TorchDefault { fan_in },
-            )?;
-            let bias = b.param("bias", vec![out_channels], x.ty.dtype, Init::TorchDefault { fan_in })?;
+            let (w, bias) =
+                conv_params(b, x, vec![out_channels.clone(), c_in, Dim::new("k", kernel)], out_channels, fan_in)?;
             let op = Op::Conv1d { stride, padding, dilation: 1, out_length: out_length.to_string() };
             b.apply(op, &[x, &w, &bias])
         })
@@ -189,13 +184,8 @@ impl ModelBuilder {
         self.scoped(name, |b| {
             let c_in = channels(b, x, "conv_transpose1d")?;
             let fan_in = known(b, &out_channels, "conv_transpose1d")? * kernel;
-            let w = b.param(
-                "weight",
-                vec![c_in, out_channels.clone(), Dim::new("k", kernel)],
-                x.ty.dtype,
-                Init::TorchDefault { fan_in },
-            )?;
-            let bias = b.param("bias", vec![out_channels], x.ty.dtype, Init::TorchDefault { fan_in })?;
+            let (w, bias) =
+                conv_params(b, x, vec![c_in, out_channels.clone(), Dim::new("k", kernel)], out_channels, fan_in)?;
             let op = Op::ConvTranspose1d {
                 stride,
                 padding,
@@ -255,6 +245,19 @@ impl ModelBuilder {
     pub fn input_f32(&mut self, name: &str, dims: Vec<Dim>) -> Result<Tensor> {
         self.input(name, DType::F32, dims)
     }
+}
+
+/// A conv weight of the given layout and its bias, both with PyTorch's default initialiser for `fan_in`.
+fn conv_params(
+    b: &mut ModelBuilder,
+    x: &Tensor,
+    weight_dims: Vec<Dim>,
+    out_channels: Dim,
+    fan_in: usize,
+) -> Result<(Tensor, Tensor)> {
+    let w = b.param("weight", weight_dims, x.ty.dtype, Init::TorchDefault { fan_in })?;
+    let bias = b.param("bias", vec![out_channels], x.ty.dtype, Init::TorchDefault { fan_in })?;
+    Ok((w, bias))
 }
 
 fn channels(b: &ModelBuilder, x: &Tensor, what: &str) -> Result<Dim> {

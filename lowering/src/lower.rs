@@ -255,6 +255,10 @@ impl<'py> Call<'_, 'py> {
                 }
             }
             Op::Scalar { value, dtype } => self.jnp("asarray")?.call1((*value, self.jnp_dtype(*dtype)?))?,
+            Op::Constant { values, dims, dtype } => {
+                let flat = self.jnp("asarray")?.call1((PyList::new(py, values)?, self.jnp_dtype(*dtype)?))?;
+                self.jnp("reshape")?.call1((flat, PyTuple::new(py, b.shape(dims)?)?))?
+            }
             Op::Unary(u) => self.unary(*u, a[0])?,
             Op::Binary(op) => {
                 let f = match op {

@@ -109,3 +109,12 @@ def time_step(step, params, opt_state, batch, rng, iters):
 
 def copy_tree(tree):
     return jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), tree)
+
+
+def cost(f, *args):
+    """(flops, bytes accessed) of the compiled program, from XLA's cost analysis (machine-independent counts)."""
+    ca = f.lower(*args).compile().cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    ca = ca or {}
+    return float(ca.get("flops", float("nan"))), float(ca.get("bytes accessed", float("nan")))

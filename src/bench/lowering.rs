@@ -53,6 +53,26 @@ struct Row {
     lowered_ms: f64,
     direct_ms: f64,
     max_abs_diff: f64,
+    /// XLA cost analysis of the compiled programs: (lowered, direct) flops and bytes accessed.
+    flops: (f64, f64),
+    bytes: (f64, f64),
+}
+
+/// (flops, bytes) pairs for the lowered and the direct function on the same arguments.
+fn costs(
+    base: &Bound<'_, PyModule>,
+    lowered: &Bound<'_, PyAny>,
+    direct: &Bound<'_, PyAny>,
+    args: &[&Bound<'_, PyAny>],
+) -> PyResult<((f64, f64), (f64, f64))> {
+    let py = base.py();
+    let mut call = |f: &Bound<'_, PyAny>| -> PyResult<(f64, f64)> {
+        let mut all: Vec<Bound<'_, PyAny>> = vec![f.clone()];
+        all.extend(args.iter().map(|a| (*a).clone()));
+        base.getattr("cost")?.call1(pyo3::types::PyTuple::new(py, all)?)?.extract()
+    };
+    let (l, d) = (call(lowered)?, call(direct)?);
+    Ok(((l.0, d.0), (l.1, d.1)))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -109,6 +129,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .import("jax.numpy")?
                 .call_method1("max", (out_l.sub(&out_d)?.call_method0("__abs__")?,))?
                 .extract()?;
+            let (flops, bytes) = costs(&base, lowered, &direct, &[params.as_any(), inputs.as_any()])?;
             let (mut tl, mut td) = (vec![], vec![]);
             for _ in 0..a.rounds {
                 tl.push(base.call_method1("time_forward", (lowered, &params, &inputs, a.iters))?.extract::<f64>()?);
@@ -121,6 +142,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 lowered_ms: median(tl) * 1e3,
                 direct_ms: median(td) * 1e3,
                 max_abs_diff: diff,
+                flops,
+                bytes,
             });
 
             // train step
@@ -152,6 +175,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let df: f64 = d.get_item(2)?.get_item("loss")?.extract()?;
                 (lf, df)
             };
+            let (flops, bytes) = costs(&base, step.step_jit.bind(py), &direct_step, &[&pl, &sl, batch.as_any(), &rng])?;
             let (mut tl, mut td) = (vec![], vec![]);
             for _ in 0..a.rounds {
                 let r: (f64, Bound<'_, PyAny>, Bound<'_, PyAny>) = base
@@ -171,31 +195,39 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 lowered_ms: median(tl) * 1e3,
                 direct_ms: median(td) * 1e3,
                 max_abs_diff: (ml - md).abs(),
+                flops,
+                bytes,
             });
         }
-        println!("\n| case | kind | batch | lowered ms | direct JAX ms | ratio | max abs diff |");
-        println!("|---|---|---|---|---|---|---|");
+        println!(
+            "\n| case | kind | batch | lowered ms | direct JAX ms | ratio | flops ratio | bytes ratio | max abs diff |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             println!(
-                "| {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.2e} |",
+                "| {} | {} | {} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.2e} |",
                 r.case,
                 r.kind,
                 r.batch,
                 r.lowered_ms,
                 r.direct_ms,
                 r.lowered_ms / r.direct_ms,
+                r.flops.0 / r.flops.1,
+                r.bytes.0 / r.bytes.1,
                 r.max_abs_diff
             );
         }
         println!(
-            "\nratio = lowered / direct (1.000 = same speed); diff: forward outputs, or first-step loss for train_step"
+            "\nratio = lowered / direct time (1.000 = same speed); flops/bytes ratios from XLA's cost analysis of the \
+             compiled programs; diff: forward outputs, or first-step loss for train_step"
         );
         if let Some(path) = &a.json {
             let items: Vec<String> = rows
                 .iter()
                 .map(|r| format!(
-                    "{{\"case\":\"{}\",\"kind\":\"{}\",\"batch\":{},\"lowered_ms\":{},\"direct_ms\":{},\"ratio\":{},\"max_abs_diff\":{},\"device\":\"{}\"}}",
-                    r.case, r.kind, r.batch, r.lowered_ms, r.direct_ms, r.lowered_ms / r.direct_ms, r.max_abs_diff, device_kind
+                    "{{\"case\":\"{}\",\"kind\":\"{}\",\"batch\":{},\"lowered_ms\":{},\"direct_ms\":{},\"ratio\":{},\"flops\":[{},{}],\"bytes\":[{},{}],\"max_abs_diff\":{},\"device\":\"{}\"}}",
+                    r.case, r.kind, r.batch, r.lowered_ms, r.direct_ms, r.lowered_ms / r.direct_ms,
+                    r.flops.0, r.flops.1, r.bytes.0, r.bytes.1, r.max_abs_diff, device_kind
                 ))
                 .collect();
             std::fs::write(path, format!("[{}]\n", items.join(",\n")))?;
