@@ -66,7 +66,7 @@ fn costs(
     args: &[&Bound<'_, PyAny>],
 ) -> PyResult<((f64, f64), (f64, f64))> {
     let py = base.py();
-    let mut call = |f: &Bound<'_, PyAny>| -> PyResult<(f64, f64)> {
+    let call = |f: &Bound<'_, PyAny>| -> PyResult<(f64, f64)> {
         let mut all: Vec<Bound<'_, PyAny>> = vec![f.clone()];
         all.extend(args.iter().map(|a| (*a).clone()));
         base.getattr("cost")?.call1(pyo3::types::PyTuple::new(py, all)?)?.extract()
