@@ -27,11 +27,20 @@ impl Tensor {
 pub struct ModelBuilder {
     graph: Graph,
     scope: Vec<String>,
+    /// Inside `reuse`: parameters that exist are shared instead of redefined.
+    reuse: bool,
+    /// Inside `frozen`: new parameters are not trainable.
+    frozen: bool,
 }
 
 impl ModelBuilder {
     pub fn new(name: impl Into<String>) -> ModelBuilder {
-        ModelBuilder { graph: Graph { name: name.into(), ..Graph::default() }, scope: vec![] }
+        ModelBuilder {
+            graph: Graph { name: name.into(), ..Graph::default() },
+            scope: vec![],
+            reuse: false,
+            frozen: false,
+        }
     }
 
     /// The current scope as a dotted path (`""` at the root).
@@ -78,15 +87,53 @@ impl ModelBuilder {
     /// A parameter called `<scope>.<local>`.
     pub fn param(&mut self, local: &str, dims: Vec<Dim>, dtype: DType, init: Init) -> Result<Tensor> {
         let name = self.qualified(local);
-        if self.graph.params.iter().any(|p| p.name == name) {
-            return Err(SpecError::Spec(format!("parameter `{name}` is defined twice (reuse the scope?)")));
-        }
         let ty = TensorType::new(dtype, dims);
+        if let Some(p) = self.graph.params.iter().find(|p| p.name == name) {
+            if !self.reuse {
+                return Err(SpecError::Spec(format!(
+                    "parameter `{name}` is defined twice (to share it, build the second use inside `reuse`)"
+                )));
+            }
+            if p.ty != ty {
+                return Err(SpecError::op(
+                    &name,
+                    "param",
+                    format!("shared parameter is {}, this use needs {ty}", p.ty),
+                ));
+            }
+            return Ok(self.push(Op::Param { name }, vec![], ty));
+        }
+        if self.reuse {
+            return Err(SpecError::Spec(format!("`reuse` of parameter `{name}`, which was never defined")));
+        }
         if ty.numel().is_none() {
             return Err(SpecError::op(&name, "param", format!("parameter shapes must be known, got {ty}")));
         }
-        self.graph.params.push(ParamSpec { name: name.clone(), ty: ty.clone(), init });
+        let trainable = !self.frozen;
+        self.graph.params.push(ParamSpec { name: name.clone(), ty: ty.clone(), init, trainable });
         Ok(self.push(Op::Param { name }, vec![], ty))
+    }
+
+    /// Builds `f` sharing the parameters it names with an earlier use of the same scope (weight tying:
+    /// the same encoder on two frames, the same denoiser at every sampling step).
+    pub fn reuse<T>(&mut self, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
+        let before = std::mem::replace(&mut self.reuse, true);
+        let out = f(self);
+        self.reuse = before;
+        out
+    }
+
+    /// Builds `f` with its new parameters frozen (no gradient, no optimiser state).
+    pub fn frozen<T>(&mut self, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
+        let before = std::mem::replace(&mut self.frozen, true);
+        let out = f(self);
+        self.frozen = before;
+        out
+    }
+
+    /// The size of `x`'s dimension `dim` as a scalar (bound at trace time for symbols).
+    pub fn dim_size(&mut self, x: &Tensor, dim: &str, dtype: DType) -> Result<Tensor> {
+        self.apply(Op::DimSize { dim: dim.to_string(), dtype }, &[x])
     }
 
     pub fn scalar(&mut self, value: f64, dtype: DType) -> Tensor {

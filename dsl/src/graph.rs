@@ -217,6 +217,11 @@ pub enum Op {
         low: i64,
         high: i64,
     },
+    /// The bound size of dimension `dim` of the input, as a scalar of `dtype` (e.g. a batch size for a mean).
+    DimSize {
+        dim: String,
+        dtype: DType,
+    },
     /// Inverted dropout, active only when the function is called with train = true.
     Dropout {
         rate: f64,
@@ -265,6 +270,13 @@ pub struct ParamSpec {
     pub name: String,
     pub ty: TensorType,
     pub init: Init,
+    /// Frozen parameters (an EMA teacher, a frozen encoder) get no gradient and no optimiser state.
+    #[serde(default = "trainable_default")]
+    pub trainable: bool,
+}
+
+fn trainable_default() -> bool {
+    true
 }
 
 impl ParamSpec {
@@ -303,6 +315,11 @@ impl Graph {
     }
 
     /// Total parameter count, when every parameter shape is known.
+    /// Names of the parameters that receive gradients.
+    pub fn trainable_params(&self) -> Vec<&str> {
+        self.params.iter().filter(|p| p.trainable).map(|p| p.name.as_str()).collect()
+    }
+
     pub fn param_count(&self) -> Option<usize> {
         self.params.iter().map(ParamSpec::count).sum()
     }

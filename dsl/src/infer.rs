@@ -146,6 +146,11 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             cx.float(x.unwrap())?;
             Ok(x.unwrap().clone())
         }
+        Op::DimSize { dim, dtype } => {
+            cx.arity(&[1])?;
+            cx.axis(x.unwrap(), dim)?;
+            Ok(TensorType::scalar(*dtype))
+        }
         Op::Cast { dtype } => {
             cx.arity(&[1])?;
             Ok(x.unwrap().with_dtype(*dtype))

@@ -104,3 +104,23 @@ fn dit_block_counts_match_the_formula() {
     assert_eq!(g.param_count(), Some(expected));
     assert!(summary(&g).contains("block.adaLN_modulation.1.weight"));
 }
+
+#[test]
+fn reuse_shares_parameters_and_checks_their_type() {
+    let mut b = ModelBuilder::new("tied");
+    let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("f", 4)]).unwrap();
+    let h = b.linear("fc", &x, Dim::new("f", 4), LinearInit::Torch, true).unwrap();
+    let h2 = b.reuse(|b| b.linear("fc", &h, Dim::new("f", 4), LinearInit::Torch, true)).unwrap();
+    assert_eq!(h2.ty, h.ty);
+    let e = b.linear("fc", &h, Dim::new("f", 4), LinearInit::Torch, true).unwrap_err().to_string();
+    assert!(e.contains("`fc.weight` is defined twice"), "{e}");
+    let e = b.reuse(|b| b.linear("fc", &h, Dim::new("g", 5), LinearInit::Torch, true)).unwrap_err().to_string();
+    assert!(e.contains("shared parameter is [f=4, f=4] f32, this use needs [f=4, g=5] f32"), "{e}");
+    let e = b.reuse(|b| b.linear("other", &h, Dim::new("f", 4), LinearInit::Torch, true)).unwrap_err().to_string();
+    assert!(e.contains("`reuse` of parameter `other.weight`, which was never defined"), "{e}");
+    let t = b.frozen(|b| b.linear("teacher", &x, Dim::new("f", 4), LinearInit::Torch, true)).unwrap();
+    b.output("y", &t).unwrap();
+    let g = b.finish().unwrap();
+    assert_eq!(g.trainable_params(), vec!["fc.weight", "fc.bias"]);
+    assert_eq!(g.params.len(), 4);
+}

@@ -39,8 +39,15 @@ impl LoweredGraph {
         inputs: &Bound<'py, PyAny>,
         rng: Option<Bound<'py, PyAny>>,
         train: bool,
+        frozen: Option<Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         self.traces.fetch_add(1, Ordering::SeqCst);
+        let frozen = match frozen.filter(|f| !f.is_none()) {
+            None => None,
+            Some(f) => {
+                Some(f.cast_into::<PyDict>().map_err(|_| PyTypeError::new_err("frozen must be a dict of arrays"))?)
+            }
+        };
         let params = params
             .cast::<PyDict>()
             .map_err(|_| PyTypeError::new_err("params must be a dict of arrays (name -> array)"))?;
@@ -55,6 +62,7 @@ impl LoweredGraph {
             plan: &self.plan,
             opts: self.opts,
             params,
+            frozen: frozen.as_ref(),
             inputs,
             rng,
             train,
@@ -95,7 +103,7 @@ pub struct GraphFn {
 
 #[pymethods]
 impl GraphFn {
-    #[pyo3(signature = (params, inputs, rng=None, train=false))]
+    #[pyo3(signature = (params, inputs, rng=None, train=false, frozen=None))]
     fn __call__<'py>(
         &self,
         py: Python<'py>,
@@ -103,8 +111,9 @@ impl GraphFn {
         inputs: Bound<'py, PyAny>,
         rng: Option<Bound<'py, PyAny>>,
         train: bool,
+        frozen: Option<Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let out = self.inner.run(py, &params, &inputs, rng, train)?;
+        let out = self.inner.run(py, &params, &inputs, rng, train, frozen)?;
         match &self.mode {
             Mode::Apply => Ok(out.into_any()),
             Mode::Loss(name) => {
@@ -167,6 +176,27 @@ pub struct TrainStepFn {
     tx: Py<PyAny>,
     jx_optax: Py<PyModule>,
     loss_name: String,
+    /// Parameters that are not trainable: passed to the loss as `frozen`, untouched by the optimiser.
+    frozen_names: Vec<String>,
+}
+
+/// Splits a parameter dict into (trainable, frozen) by the frozen names.
+fn split_params<'py>(
+    params: &Bound<'py, PyAny>,
+    frozen_names: &[String],
+) -> PyResult<(Bound<'py, PyDict>, Bound<'py, PyDict>)> {
+    let py = params.py();
+    let all = params.cast::<PyDict>().map_err(|_| PyTypeError::new_err("params must be a dict of arrays"))?;
+    let (trainable, frozen) = (PyDict::new(py), PyDict::new(py));
+    for (k, v) in all.iter() {
+        let name: String = k.extract()?;
+        if frozen_names.contains(&name) {
+            frozen.set_item(k, v)?;
+        } else {
+            trainable.set_item(k, v)?;
+        }
+    }
+    Ok((trainable, frozen))
 }
 
 #[pymethods]
@@ -179,13 +209,16 @@ impl TrainStepFn {
         batch: Bound<'py, PyAny>,
         rng: Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyTuple>> {
-        let res = self.value_and_grad.bind(py).call1((&params, batch, rng, true))?;
+        let (trainable, frozen) = split_params(&params, &self.frozen_names)?;
+        let res = self.value_and_grad.bind(py).call1((&trainable, batch, rng, true, &frozen))?;
         let (loss_aux, grads): (Bound<'py, PyAny>, Bound<'py, PyAny>) = res.extract()?;
         let (loss, aux): (Bound<'py, PyAny>, Bound<'py, PyDict>) = loss_aux.extract()?;
         let optax = self.jx_optax.bind(py);
-        let upd = self.tx.bind(py).call_method1("update", (&grads, opt_state, &params))?;
+        let upd = self.tx.bind(py).call_method1("update", (&grads, opt_state, &trainable))?;
         let (updates, new_state): (Bound<'py, PyAny>, Bound<'py, PyAny>) = upd.extract()?;
-        let new_params = optax.call_method1("apply_updates", (&params, updates))?;
+        let new_params = optax.call_method1("apply_updates", (&trainable, updates))?.cast_into::<PyDict>()?;
+        new_params.update(frozen.as_mapping())?;
+        let new_params = new_params.into_any();
         let metrics = PyDict::new(py);
         metrics.set_item(&self.loss_name, loss)?;
         metrics.set_item("grad_norm", optax.call_method1("global_norm", (&grads,))?)?;
@@ -321,6 +354,8 @@ pub struct TrainStep {
     pub loss: Py<GraphFn>,
     pub tx: Py<PyAny>,
     pub step_jit: Py<PyAny>,
+    /// The graph's frozen parameters (kept out of the optimiser state).
+    pub frozen_names: Vec<String>,
 }
 
 impl TrainStep {
@@ -332,6 +367,7 @@ impl TrainStep {
         opts: LowerOptions,
     ) -> Result<TrainStep> {
         optimizer.validate()?;
+        let frozen_names: Vec<String> = graph.params.iter().filter(|p| !p.trainable).map(|p| p.name.clone()).collect();
         let loss_fn = loss_fn(py, graph, loss, opts)?;
         let build = || -> PyResult<TrainStep> {
             let jax = py.import("jax")?;
@@ -344,17 +380,20 @@ impl TrainStep {
                 tx: tx.clone().unbind(),
                 jx_optax: py.import("optax")?.unbind(),
                 loss_name: loss.to_string(),
+                frozen_names: frozen_names.clone(),
             };
             let kw = PyDict::new(py);
             kw.set_item("donate_argnums", (0, 1))?;
             let step_jit = jit(py, step, Some(&kw))?.unbind();
-            Ok(TrainStep { loss: loss_fn.clone_ref(py), tx: tx.unbind(), step_jit })
+            Ok(TrainStep { loss: loss_fn.clone_ref(py), tx: tx.unbind(), step_jit, frozen_names: frozen_names.clone() })
         };
         build().py_context(py, "building the train step")
     }
 
+    /// The optimiser state for the trainable part of `params`.
     pub fn init_state<'py>(&self, py: Python<'py>, params: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
-        self.tx.bind(py).call_method1("init", (params,))
+        let (trainable, _) = split_params(params, &self.frozen_names)?;
+        self.tx.bind(py).call_method1("init", (trainable,))
     }
 
     /// One step; the passed params and state are donated (do not reuse them).

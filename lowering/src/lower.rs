@@ -142,6 +142,8 @@ pub struct Call<'a, 'py> {
     pub plan: &'a Plan,
     pub opts: LowerOptions,
     pub params: &'a Bound<'py, PyDict>,
+    /// Parameters held out of differentiation (looked up after `params`).
+    pub frozen: Option<&'a Bound<'py, PyDict>>,
     pub inputs: &'a Bound<'py, PyDict>,
     pub rng: Option<Bound<'py, PyAny>>,
     pub train: bool,
@@ -240,7 +242,14 @@ impl<'py> Call<'_, 'py> {
                 }
             }
             Op::Param { name } => {
-                let Some(p) = self.params.get_item(name)? else {
+                let found = match self.params.get_item(name)? {
+                    Some(p) => Some(p),
+                    None => match self.frozen {
+                        Some(f) => f.get_item(name)?,
+                        None => None,
+                    },
+                };
+                let Some(p) = found else {
                     return Err(PyKeyError::new_err(format!("missing parameter `{name}` ({ty})")));
                 };
                 let shape = shape_of(&p)?;
@@ -405,6 +414,10 @@ impl<'py> Call<'_, 'py> {
                 kw.set_item("axis", -1)?;
                 let e = self.jnp("concatenate")?.call((PyList::new(py, parts)?,), Some(&kw))?;
                 self.cast(&e, ty.dtype)?
+            }
+            Op::DimSize { dim, dtype } => {
+                let n = b.size(&in_ty(0).dims[axis(in_ty(0), dim)])?;
+                self.jnp("asarray")?.call1((n, self.jnp_dtype(*dtype)?))?
             }
             Op::StopGradient => self.lax("stop_gradient")?.call1((a[0],))?,
             Op::Cast { dtype } => self.cast(a[0], *dtype)?,

@@ -221,3 +221,54 @@ fn call_time_errors_name_the_cause() {
         Ok(())
     })
 }
+
+#[test]
+fn frozen_parameters_get_no_update_and_shared_parameters_one_gradient() {
+    with_py(|py| {
+        // y = (x @ W) @ W (W shared by two uses) + t, where t is frozen; loss = mean(y^2).
+        let mut b = ModelBuilder::new("tied");
+        let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("f", 4)]).unwrap();
+        let w = b
+            .param(
+                "w",
+                vec![Dim::new("f", 4), Dim::new("f", 4)],
+                afro_dsl::DType::F32,
+                afro_dsl::Init::Normal { std: 0.5 },
+            )
+            .unwrap();
+        let h = b.matmul(&x, &w).unwrap();
+        let w2 = b
+            .reuse(|b| {
+                b.param("w", vec![Dim::new("f", 4), Dim::new("f", 4)], afro_dsl::DType::F32, afro_dsl::Init::Zeros)
+            })
+            .unwrap();
+        let h2 = b.matmul(&h, &w2).unwrap();
+        let t = b.frozen(|b| b.param("t", vec![Dim::new("f", 4)], afro_dsl::DType::F32, afro_dsl::Init::Ones)).unwrap();
+        let y = b.add(&h2, &t).unwrap();
+        let sq = b.square(&y).unwrap();
+        let loss = b.mean_all(&sq).unwrap();
+        b.output("loss", &loss).unwrap();
+        let g = b.finish().unwrap();
+        assert_eq!(g.params.len(), 2, "the reused weight is one parameter");
+        assert_eq!(g.trainable_params(), vec!["w"]);
+        let opt = OptimizerSpec { lr: 1e-2, schedule: Schedule::Constant, ..OptimizerSpec::afro_default(100, 5) };
+        let step = TrainStep::new(py, g.clone(), "loss", &opt, LowerOptions::default()).unwrap();
+        let model = Model::lower(py, g, None, LowerOptions::default()).unwrap();
+        let params = model.init(py, 0)?;
+        let batch = example_inputs(py, &model, &dims(8), 1)?;
+        let state = step.init_state(py, params.as_any())?;
+        // Adam's state holds moments for `w` only.
+        let leaves = py.import("jax.tree_util")?.call_method1("tree_leaves", (&state,))?;
+        let sizes: Vec<usize> = leaves.try_iter()?.map(|l| l?.getattr("size")?.extract()).collect::<PyResult<_>>()?;
+        assert_eq!(sizes.iter().filter(|&&s| s == 16).count(), 2, "mu and nu of w: {sizes:?}");
+        assert!(!sizes.contains(&4), "no state for the frozen t: {sizes:?}");
+        let w0: Vec<f64> = params.get_item("w")?.unwrap().call_method0("ravel")?.call_method0("tolist")?.extract()?;
+        let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+        let (p, _, _) = step.step(py, params.copy()?.into_any(), state, batch.as_any(), &rng)?;
+        let t1: Vec<f64> = p.get_item("t")?.call_method0("tolist")?.extract()?;
+        let w1: Vec<f64> = p.get_item("w")?.call_method0("ravel")?.call_method0("tolist")?.extract()?;
+        assert_eq!(t1, vec![1.0; 4], "frozen parameter unchanged");
+        assert!(w0.iter().zip(&w1).all(|(a, b)| a != b), "every entry of w moved");
+        Ok(())
+    })
+}
