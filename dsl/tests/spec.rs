@@ -96,16 +96,6 @@ fn toml_errors_name_the_cause() {
 }
 
 #[test]
-fn dit_block_counts_match_the_formula() {
-    let g = samples::dit_block(256, 4, 1).unwrap();
-    let h = 256;
-    // adaLN H*6H+6H, qkv H*3H+3H, proj H*H+H, fc1 H*4H+4H, fc2 4H*H+H
-    let expected = (h * 6 * h + 6 * h) + (h * 3 * h + 3 * h) + (h * h + h) + (h * 4 * h + 4 * h) + (4 * h * h + h);
-    assert_eq!(g.param_count(), Some(expected));
-    assert!(summary(&g).contains("block.adaLN_modulation.1.weight"));
-}
-
-#[test]
 fn reuse_shares_parameters_and_checks_their_type() {
     let mut b = ModelBuilder::new("tied");
     let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("f", 4)]).unwrap();

@@ -399,7 +399,9 @@ impl<'py> Call<'_, 'py> {
             Op::Sinusoidal { dim, max_period, order, shift } => {
                 let half = b.size(dim)? / 2;
                 let f32 = self.jnp("float32")?;
-                let i = self.jnp("arange")?.call1((half, &f32))?;
+                let kw = PyDict::new(py);
+                kw.set_item("dtype", &f32)?;
+                let i = self.jnp("arange")?.call((half,), Some(&kw))?;
                 let rate = -max_period.ln() / (half - shift) as f64;
                 let freqs = self.jnp("exp")?.call1((i.mul(rate)?,))?;
                 let t = self.jnp("asarray")?.call1((a[0], &f32))?;

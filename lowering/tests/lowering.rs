@@ -63,7 +63,7 @@ fn dit_with_random_params<'py>(py: Python<'py>, model: &Model) -> PyResult<Bound
 #[test]
 fn vmap_equals_a_loop_over_the_batch() {
     with_py(|py| {
-        let g = samples::dit_block(32, 4, 3).unwrap();
+        let g = afro_models::dit::block_graph(32, 4, 3).unwrap();
         let model = Model::lower(py, g, Some(&["y"]), LowerOptions::default()).unwrap();
         let params = dit_with_random_params(py, &model)?;
         let jax = py.import("jax")?;
@@ -99,7 +99,8 @@ fn vmap_equals_a_loop_over_the_batch() {
 fn dit_block_is_identity_at_init() {
     with_py(|py| {
         let model =
-            Model::lower(py, samples::dit_block(32, 4, 3).unwrap(), Some(&["y"]), LowerOptions::default()).unwrap();
+            Model::lower(py, afro_models::dit::block_graph(32, 4, 3).unwrap(), Some(&["y"]), LowerOptions::default())
+                .unwrap();
         let params = model.init(py, 0)?;
         let inputs = example_inputs(py, &model, &dims(2), 4)?;
         let y = model.apply(py, params.as_any(), inputs.as_any(), None, false)?.get_item("y")?.unwrap();
@@ -162,7 +163,7 @@ fn train_step_lowers_the_loss_and_ema_follows_the_formula() {
 #[test]
 fn bf16_compute_returns_f32_close_to_f32() {
     with_py(|py| {
-        let g = samples::dit_block(32, 4, 3).unwrap();
+        let g = afro_models::dit::block_graph(32, 4, 3).unwrap();
         let f32m = Model::lower(py, g.clone(), Some(&["y"]), LowerOptions::default()).unwrap();
         let bf16 = Model::lower(py, g, Some(&["y"]), LowerOptions { compute: afro_dsl::DType::Bf16 }).unwrap();
         let params = dit_with_random_params(py, &f32m)?;

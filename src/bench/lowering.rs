@@ -96,7 +96,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Case {
             name: format!("dit_block(T={})", a.dit_tokens),
             baseline: "dit",
-            graph: samples::dit_block(256, heads, a.dit_tokens)?,
+            graph: afro_models::dit::block_graph(256, heads, a.dit_tokens)?,
             forward_output: "y",
             batch: a.dit_batch,
         },

@@ -1,0 +1,10 @@
+//! afro-models: the networks and objectives of AFRO as specs built with the afro-dsl builder.
+//! Sizes, initialisers and conventions follow shared/reference/afro-reference.md; where paper and reference
+//! code differ, the choice is a config field with the documented default.
+
+pub mod afro;
+pub mod diffusion;
+pub mod dit;
+pub mod idm;
+pub mod pointnet;
+pub mod vicreg;

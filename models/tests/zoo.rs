@@ -1,0 +1,230 @@
+//! The model zoo against hand-derived parameter counts and independent renderings of the formulas.
+
+use afro_dsl::{DType, Dim, Graph, ModelBuilder};
+use afro_lowering::emit::example_inputs;
+use afro_lowering::pyenv::start_python;
+use afro_lowering::{LowerOptions, Model, TrainStep};
+use afro_models::afro::{afro_objective, AfroConfig, TARGET_ENCODER};
+use afro_models::diffusion::{add_noise, squared_cosine_alphas_cumprod};
+use afro_models::dit::{block_graph, fdm, FdmConfig};
+use afro_models::idm::{idm, IdmConfig};
+use afro_models::pointnet::{dp3_pointnet, PointNetConfig};
+use afro_models::vicreg::{vicreg, VicregConfig};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::collections::BTreeMap;
+
+fn with_py<T>(f: impl FnOnce(Python<'_>) -> PyResult<T>) -> T {
+    start_python().expect("the project's Python environment");
+    Python::attach(|py| match f(py) {
+        Ok(v) => v,
+        Err(e) => panic!("{}", afro_lowering::error::describe(py, &e)),
+    })
+}
+
+fn count(g: &Graph, prefix: &str) -> usize {
+    g.params.iter().filter(|p| p.name.starts_with(prefix)).map(|p| p.count().unwrap()).sum()
+}
+
+fn linear(i: usize, o: usize) -> usize {
+    i * o + o
+}
+
+fn pointnet_graph() -> Graph {
+    let mut b = ModelBuilder::new("enc");
+    let x = b.input_f32("pc", vec![Dim::sym("batch", "B"), Dim::new("points", 512), Dim::new("xyz", 3)]).unwrap();
+    let z = dp3_pointnet(&mut b, "encoder", &x, &PointNetConfig::default()).unwrap();
+    b.output("z", &z).unwrap();
+    b.finish().unwrap()
+}
+
+#[test]
+fn parameter_counts_match_the_reference_architectures() {
+    // DP3 PointNet: Linear(3,64) LN(64) Linear(64,128) LN(128) Linear(128,256) LN(256) Linear(256,64) LN(64);
+    // a LayerNorm has 2*C parameters.
+    let g = pointnet_graph();
+    let expected = linear(3, 64) + 128 + linear(64, 128) + 256 + linear(128, 256) + 512 + linear(256, 64) + 128;
+    assert_eq!(g.param_count(), Some(expected));
+    let names: Vec<&str> = g.params.iter().map(|p| p.name.as_str()).collect();
+    for n in ["encoder.mlp.0.weight", "encoder.mlp.1.weight", "encoder.mlp.3.weight", "encoder.mlp.7.bias"] {
+        assert!(names.contains(&n), "{n} missing from {names:?}");
+    }
+    assert!(names.contains(&"encoder.final_projection.1.weight"));
+
+    // IDM: Linear(64,256) GELU Linear(256,128) GELU Linear(128,16).
+    let mut b = ModelBuilder::new("idm");
+    let d = b.input_f32("d", vec![Dim::sym("batch", "B"), Dim::new("z", 64)]).unwrap();
+    let a = idm(&mut b, "idm", &d, &IdmConfig::default()).unwrap();
+    assert_eq!(a.ty.dims[1], Dim::new("act", 16));
+    b.output("a", &a).unwrap();
+    assert_eq!(b.finish().unwrap().param_count(), Some(linear(64, 256) + linear(256, 128) + linear(128, 16)));
+
+    // DiT block (H): adaLN H->6H, qkv H->3H, proj H->H, fc1 H->4H, fc2 4H->H.
+    let h = 256;
+    let block = linear(h, 6 * h) + linear(h, 3 * h) + linear(h, h) + linear(h, 4 * h) + linear(4 * h, h);
+    assert_eq!(block_graph(h, 4, 1).unwrap().param_count(), Some(block));
+
+    // FDM: x_embedder 64->H, pos H, t_embedder 256->H->H, z_embedder 64->H, a_embedder 16->H,
+    // cond 3H->H->H, 4 blocks, final H->64.
+    let mut b = ModelBuilder::new("fdm");
+    let bd = Dim::sym("batch", "B");
+    let noisy = b.input_f32("noisy", vec![bd.clone(), Dim::new("z", 64)]).unwrap();
+    let tau = b.input("tau", DType::I32, vec![bd.clone()]).unwrap();
+    let zc = b.input_f32("zc", vec![bd.clone(), Dim::new("z", 64)]).unwrap();
+    let al = b.input_f32("alpha", vec![bd, Dim::new("act", 16)]).unwrap();
+    let out = fdm(&mut b, "fdm", &noisy, &tau, &zc, &al, &FdmConfig::default()).unwrap();
+    b.output("pred", &out).unwrap();
+    let g = b.finish().unwrap();
+    let expected = linear(64, h)
+        + h
+        + linear(256, h)
+        + linear(h, h)
+        + linear(64, h)
+        + linear(16, h)
+        + linear(3 * h, h)
+        + linear(h, h)
+        + 4 * block
+        + linear(h, 64);
+    assert_eq!(g.param_count(), Some(expected));
+}
+
+#[test]
+fn squared_cosine_schedule_matches_the_closed_form() {
+    // Without the 0.999 cap the product telescopes: abar_i = f((i+1)/T) / f(0).
+    let f = |t: f64| ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+    let abar = squared_cosine_alphas_cumprod(100);
+    assert_eq!(abar.len(), 100);
+    for (i, a) in abar.iter().enumerate().take(99) {
+        assert!((a - f((i + 1) as f64 / 100.0) / f(0.0)).abs() < 1e-12, "step {i}");
+    }
+    assert!(abar.windows(2).all(|w| w[1] < w[0]) && abar[99] > 0.0 && abar[0] < 1.0);
+}
+
+/// VICReg terms of a 4x3 example computed by hand (independently of the spec) in f64.
+fn vicreg_by_hand(p: &[[f64; 3]; 4], t: &[[f64; 3]; 4], c: &VicregConfig) -> (f64, f64, f64, f64) {
+    let n = 4.0;
+    let inv = p.iter().zip(t).flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y))).sum::<f64>() / 12.0;
+    let var_cov = |x: &[[f64; 3]; 4]| {
+        let mean: Vec<f64> = (0..3).map(|j| x.iter().map(|r| r[j]).sum::<f64>() / n).collect();
+        let mut v = 0.0;
+        for (j, m) in mean.iter().enumerate() {
+            let var = x.iter().map(|r| (r[j] - m).powi(2)).sum::<f64>() / (n - c.ddof as f64);
+            v += (c.gamma - (var + c.eps).sqrt()).max(0.0);
+        }
+        let mut cov = 0.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                if i != j {
+                    let cij = x.iter().map(|r| (r[i] - mean[i]) * (r[j] - mean[j])).sum::<f64>() / (n - 1.0);
+                    cov += cij * cij;
+                }
+            }
+        }
+        (v / 3.0, cov / 3.0)
+    };
+    let ((vp, cp), (vt, ct)) = (var_cov(p), var_cov(t));
+    let (var, cov) = ((vp + vt) / 2.0, cp + ct);
+    (c.inv_weight * inv + c.var_weight * var + c.cov_weight * cov, inv, var, cov)
+}
+
+#[test]
+fn vicreg_matches_a_hand_computed_example() {
+    let p = [[0.1, 0.5, -0.3], [0.4, -0.2, 0.9], [-0.6, 0.3, 0.2], [0.2, 0.1, -0.5]];
+    let t = [[0.0, 0.6, -0.1], [0.5, -0.4, 0.7], [-0.3, 0.2, 0.4], [0.1, 0.0, -0.6]];
+    for ddof in [0, 1] {
+        let cfg = VicregConfig { ddof, ..VicregConfig::default() };
+        let mut b = ModelBuilder::new("vicreg");
+        let dims = vec![Dim::sym("batch", "B"), Dim::new("z", 3)];
+        let (pi, ti) = (b.input_f32("p", dims.clone()).unwrap(), b.input_f32("t", dims).unwrap());
+        let terms = vicreg(&mut b, "vicreg", &pi, &ti, &cfg).unwrap();
+        for (n, v) in [("loss", &terms.loss), ("inv", &terms.inv), ("var", &terms.var), ("cov", &terms.cov)] {
+            b.output(n, v).unwrap();
+        }
+        let expected = vicreg_by_hand(&p, &t, &cfg);
+        let got: Vec<f64> = with_py(|py| {
+            let m = Model::lower(py, b.finish().unwrap(), None, LowerOptions::default()).unwrap();
+            let jnp = py.import("jax.numpy")?;
+            let inputs = PyDict::new(py);
+            inputs.set_item("p", jnp.call_method1("asarray", (p.to_vec(),))?.call_method1("astype", ("float32",))?)?;
+            inputs.set_item("t", jnp.call_method1("asarray", (t.to_vec(),))?.call_method1("astype", ("float32",))?)?;
+            let out = m.apply(py, PyDict::new(py).as_any(), inputs.as_any(), None, false)?;
+            ["loss", "inv", "var", "cov"].iter().map(|k| out.get_item(k)?.unwrap().extract::<f64>()).collect()
+        });
+        let want = [expected.0, expected.1, expected.2, expected.3];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "ddof {ddof}: got {got:?}, want {want:?}");
+        }
+    }
+}
+
+#[test]
+fn add_noise_follows_the_forward_process() {
+    let abar = squared_cosine_alphas_cumprod(100);
+    let mut b = ModelBuilder::new("noise");
+    let bd = Dim::sym("batch", "B");
+    let x0 = b.input_f32("x0", vec![bd.clone(), Dim::new("z", 2)]).unwrap();
+    let eps = b.input_f32("eps", vec![bd.clone(), Dim::new("z", 2)]).unwrap();
+    let t = b.input("t", DType::I32, vec![bd]).unwrap();
+    let xt = add_noise(&mut b, &x0, &eps, &t, &abar).unwrap();
+    b.output("xt", &xt).unwrap();
+    let got: Vec<Vec<f64>> = with_py(|py| {
+        let m = Model::lower(py, b.finish().unwrap(), None, LowerOptions::default()).unwrap();
+        let jnp = py.import("jax.numpy")?;
+        let inputs = PyDict::new(py);
+        inputs.set_item("x0", jnp.call_method1("asarray", (vec![vec![1.0f32, -2.0], vec![0.5, 3.0]],))?)?;
+        inputs.set_item("eps", jnp.call_method1("asarray", (vec![vec![0.3f32, 0.1], vec![-1.0, 2.0]],))?)?;
+        inputs.set_item("t", jnp.call_method1("asarray", (vec![0i32, 77],))?.call_method1("astype", ("int32",))?)?;
+        let out = m.apply(py, PyDict::new(py).as_any(), inputs.as_any(), None, false)?;
+        out.get_item("xt")?.unwrap().call_method0("tolist")?.extract()
+    });
+    let rows = [([1.0, -2.0], [0.3, 0.1], 0usize), ([0.5, 3.0], [-1.0, 2.0], 77)];
+    for (r, (x, e, step)) in rows.iter().enumerate() {
+        for j in 0..2 {
+            let want = abar[*step].sqrt() * x[j] + (1.0 - abar[*step]).sqrt() * e[j];
+            assert!((got[r][j] - want).abs() < 1e-5, "row {r}: {} vs {want}", got[r][j]);
+        }
+    }
+}
+
+fn small_afro() -> AfroConfig {
+    AfroConfig {
+        points: 32,
+        fdm: FdmConfig { hidden: 32, depth: 1, heads: 2, freq: 32, zero_init_output: true },
+        ..AfroConfig::default()
+    }
+}
+
+#[test]
+fn afro_objective_trains_the_online_networks_only() {
+    let g = afro_objective(&small_afro()).unwrap();
+    let trainable = g.trainable_params();
+    assert!(trainable.iter().all(|n| !n.starts_with(TARGET_ENCODER)));
+    assert!(trainable.iter().any(|n| n.starts_with("encoder.")) && trainable.iter().any(|n| n.starts_with("fdm.")));
+    // Teacher and student are the same architecture; the IDM and FDM are shared by the two terms.
+    assert_eq!(count(&g, "encoder."), count(&g, "target_encoder."));
+    assert_eq!(g.params.iter().filter(|p| p.name == "idm.0.weight").count(), 1);
+    with_py(|py| {
+        let opt = afro_dsl::OptimizerSpec::afro_default(100, 5);
+        let step = TrainStep::new(py, g.clone(), "loss", &opt, LowerOptions::default()).unwrap();
+        let model = Model::lower(py, g.clone(), None, LowerOptions::default()).unwrap();
+        let params = model.init(py, 0)?;
+        let teacher_before: Vec<f64> = params
+            .get_item("target_encoder.mlp.0.weight")?
+            .unwrap()
+            .call_method0("ravel")?
+            .call_method0("tolist")?
+            .extract()?;
+        let batch = example_inputs(py, &model, &BTreeMap::from([("B".to_string(), 8)]), 3)?;
+        let state = step.init_state(py, params.as_any())?;
+        let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+        let (p, _, m) = step.step(py, params.into_any(), state, batch.as_any(), &rng)?;
+        for k in ["loss", "loss_fwd", "loss_bwd", "feature_std"] {
+            let v: f64 = m.get_item(k)?.unwrap_or_else(|| panic!("metric {k}")).extract()?;
+            assert!(v.is_finite(), "{k} = {v}");
+        }
+        let teacher_after: Vec<f64> =
+            p.get_item("target_encoder.mlp.0.weight")?.call_method0("ravel")?.call_method0("tolist")?.extract()?;
+        assert_eq!(teacher_before, teacher_after, "the teacher is frozen in the step");
+        Ok(())
+    })
+}
