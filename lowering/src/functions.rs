@@ -221,7 +221,7 @@ impl TrainStepFn {
         let new_params = new_params.into_any();
         let metrics = PyDict::new(py);
         metrics.set_item(&self.loss_name, loss)?;
-        metrics.set_item("grad_norm", optax.call_method1("global_norm", (&grads,))?)?;
+        metrics.set_item("grad_norm", optax.getattr("tree")?.call_method1("norm", (&grads,))?)?;
         for (k, v) in aux.iter() {
             metrics.set_item(k, v)?;
         }

@@ -47,3 +47,105 @@ pub fn add_noise(
     let ns = b.mul(noise, &s)?;
     b.add(&xa, &ns)
 }
+
+/// What the denoiser predicts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Prediction {
+    /// The clean sample x0 (AFRO/DP3 policies).
+    Sample,
+    /// The added noise.
+    Epsilon,
+}
+
+/// DDIM sampling (Song et al. 2021, eta = 0) with diffusers' defaults as DP3 configures them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DdimConfig {
+    pub train_steps: usize,
+    pub inference_steps: usize,
+    pub clip_sample: bool,
+    pub prediction: Prediction,
+    /// The last step goes to alpha-bar = 1 (diffusers' `set_alpha_to_one`).
+    pub set_alpha_to_one: bool,
+}
+
+impl Default for DdimConfig {
+    fn default() -> Self {
+        DdimConfig {
+            train_steps: 100,
+            inference_steps: 10,
+            clip_sample: true,
+            prediction: Prediction::Sample,
+            set_alpha_to_one: true,
+        }
+    }
+}
+
+impl DdimConfig {
+    /// "leading" spacing: t = (inference_steps - 1 - i) * (train_steps / inference_steps).
+    pub fn timesteps(&self) -> Vec<usize> {
+        let ratio = self.train_steps / self.inference_steps.max(1);
+        (0..self.inference_steps).rev().map(|i| i * ratio).collect()
+    }
+}
+
+/// The denoiser called at every step: `(builder, x_t, t [batch] i32, first call) -> prediction`.
+pub type Denoiser<'a> = dyn FnMut(&mut ModelBuilder, &Tensor, &Tensor, bool) -> Result<Tensor> + 'a;
+
+/// Unrolls DDIM from `x_t` (pure noise at the first timestep) through `cfg.inference_steps` denoiser calls.
+/// The timesteps are constants, so the whole sampler is one graph that jit compiles once.
+pub fn ddim_sample(
+    b: &mut ModelBuilder,
+    x_t: &Tensor,
+    abar: &[f64],
+    cfg: &DdimConfig,
+    denoise: &mut Denoiser<'_>,
+) -> Result<Tensor> {
+    if cfg.inference_steps == 0 || cfg.inference_steps > cfg.train_steps || abar.len() != cfg.train_steps {
+        return Err(SpecError::Spec(format!(
+            "ddim: need 1 <= inference_steps ({}) <= train_steps ({}) = schedule length ({})",
+            cfg.inference_steps,
+            cfg.train_steps,
+            abar.len()
+        )));
+    }
+    let ratio = cfg.train_steps / cfg.inference_steps;
+    let batch = x_t.ty.dims[0].clone();
+    let mut x = x_t.clone();
+    for (i, t) in cfg.timesteps().into_iter().enumerate() {
+        let ts = b.scalar(t as f64, DType::I32);
+        let ts = b.broadcast_to(&ts, vec![batch.clone()])?;
+        let out = denoise(b, &x, &ts, i == 0)?;
+        let (a_t, a_prev) = (
+            abar[t],
+            if t >= ratio {
+                abar[t - ratio]
+            } else if cfg.set_alpha_to_one {
+                1.0
+            } else {
+                abar[0]
+            },
+        );
+        let mut x0 = match cfg.prediction {
+            Prediction::Sample => out.clone(),
+            Prediction::Epsilon => {
+                let s = b.scale(&out, -(1.0 - a_t).sqrt())?;
+                let num = b.add(&x, &s)?;
+                b.scale(&num, 1.0 / a_t.sqrt())?
+            }
+        };
+        if cfg.clip_sample {
+            let lo = b.scalar(-1.0, x0.ty.dtype);
+            let hi = b.scalar(1.0, x0.ty.dtype);
+            x0 = b.binary(afro_dsl::BinaryOp::Maximum, &x0, &lo)?;
+            x0 = b.binary(afro_dsl::BinaryOp::Minimum, &x0, &hi)?;
+        }
+        // eps implied by (x_t, x0), then step to t_prev with eta = 0.
+        let s = b.scale(&x0, -a_t.sqrt())?;
+        let num = b.add(&x, &s)?;
+        let eps = b.scale(&num, 1.0 / (1.0 - a_t).sqrt())?;
+        let xa = b.scale(&x0, a_prev.sqrt())?;
+        let ea = b.scale(&eps, (1.0 - a_prev).sqrt())?;
+        x = b.add(&xa, &ea)?;
+    }
+    Ok(x)
+}

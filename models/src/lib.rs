@@ -7,4 +7,5 @@ pub mod diffusion;
 pub mod dit;
 pub mod idm;
 pub mod pointnet;
+pub mod unet;
 pub mod vicreg;

@@ -228,3 +228,145 @@ fn afro_objective_trains_the_online_networks_only() {
         Ok(())
     })
 }
+
+mod policy {
+    use super::*;
+    use afro_models::diffusion::{ddim_sample, DdimConfig};
+    use afro_models::unet::{conditional_unet1d, UnetConfig};
+
+    fn unet_graph(act: usize, cond: usize, cfg: &UnetConfig) -> Graph {
+        let mut b = ModelBuilder::new("unet");
+        let bd = Dim::sym("batch", "B");
+        let x = b.input_f32("sample", vec![bd.clone(), Dim::new("horizon", 16), Dim::new("act", act)]).unwrap();
+        let t = b.input("t", DType::I32, vec![bd.clone()]).unwrap();
+        let g = b.input_f32("global_cond", vec![bd, Dim::new("obs", cond)]).unwrap();
+        let y = conditional_unet1d(&mut b, "unet", &x, &t, &g, cfg).unwrap();
+        assert_eq!(y.ty, x.ty);
+        b.output("pred", &y).unwrap();
+        b.finish().unwrap()
+    }
+
+    /// The count of diffusion_policy's ConditionalUnet1D, written out from its module structure.
+    fn unet_count(act: usize, cond: usize, dims: &[usize], k: usize, embed: usize) -> usize {
+        let conv = |i: usize, o: usize, k: usize| i * o * k + o;
+        let block = |i: usize, o: usize| conv(i, o, k) + 2 * o;
+        let c = embed + cond;
+        let res =
+            |i: usize, o: usize| block(i, o) + linear(c, 2 * o) + block(o, o) + if i != o { conv(i, o, 1) } else { 0 };
+        let mut n = linear(embed, 4 * embed) + linear(4 * embed, embed);
+        let mut prev = act;
+        for (i, &d) in dims.iter().enumerate() {
+            n += res(prev, d) + res(d, d) + if i + 1 < dims.len() { conv(d, d, 3) } else { 0 };
+            prev = d;
+        }
+        let mid = *dims.last().unwrap();
+        n += 2 * res(mid, mid);
+        let mut x = mid;
+        for level in (0..dims.len() - 1).rev() {
+            let o = dims[level];
+            n += res(x + dims[level + 1], o) + res(o, o) + (o * o * 4 + o);
+            x = o;
+        }
+        n + block(dims[0], dims[0]) + conv(dims[0], act, 1)
+    }
+
+    #[test]
+    fn unet_parameter_count_matches_the_module_structure() {
+        let cfg = UnetConfig::default();
+        let g = unet_graph(4, 256, &cfg);
+        assert_eq!(g.param_count(), Some(unet_count(4, 256, &[512, 1024, 2048], 5, 128)));
+        let names: Vec<&str> = g.params.iter().map(|p| p.name.as_str()).collect();
+        for n in [
+            "unet.diffusion_step_encoder.1.weight",
+            "unet.down_modules.0.0.blocks.0.block.0.weight",
+            "unet.down_modules.0.0.cond_encoder.1.weight",
+            "unet.down_modules.0.0.residual_conv.weight",
+            "unet.down_modules.0.2.conv.weight",
+            "unet.up_modules.1.2.conv.weight",
+            "unet.final_conv.1.weight",
+        ] {
+            assert!(names.contains(&n), "{n} missing");
+        }
+    }
+
+    #[test]
+    fn small_unet_runs_and_ddim_matches_a_hand_loop() {
+        let cfg = UnetConfig { down_dims: vec![16, 32], kernel: 5, groups: 8, step_embed: 16 };
+        let g = unet_graph(3, 8, &cfg);
+        let ddim = DdimConfig::default();
+        let abar = squared_cosine_alphas_cumprod(100);
+        // DDIM around a simple denoiser (x0 = 0.5 x_t, clipped): the graph against the same recursion in f64.
+        let mut b = ModelBuilder::new("ddim");
+        let xt = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("z", 2)]).unwrap();
+        let mut half =
+            |b: &mut ModelBuilder, x: &afro_dsl::Tensor, _t: &afro_dsl::Tensor, _first: bool| b.scale(x, 0.5);
+        let y = ddim_sample(&mut b, &xt, &abar, &ddim, &mut half).unwrap();
+        b.output("y", &y).unwrap();
+        let sampler = b.finish().unwrap();
+        let start = [[3.0f64, -0.4], [0.7, 1.9]];
+        let mut want = start;
+        let ts = ddim.timesteps();
+        assert_eq!(ts, vec![90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
+        for &t in &ts {
+            let prev = if t >= 10 { abar[t - 10] } else { 1.0 };
+            for row in want.iter_mut() {
+                for v in row.iter_mut() {
+                    let x0 = (0.5 * *v).clamp(-1.0, 1.0);
+                    let eps = (*v - abar[t].sqrt() * x0) / (1.0 - abar[t]).sqrt();
+                    *v = prev.sqrt() * x0 + (1.0 - prev).sqrt() * eps;
+                }
+            }
+        }
+        with_py(|py| {
+            let m = Model::lower(py, g, None, LowerOptions::default()).unwrap();
+            let params = m.init(py, 0)?;
+            let inputs = example_inputs(py, &m, &BTreeMap::from([("B".to_string(), 2)]), 0)?;
+            let out = m.apply(py, params.as_any(), inputs.as_any(), None, false)?.get_item("pred")?.unwrap();
+            assert_eq!(out.getattr("shape")?.extract::<Vec<usize>>()?, vec![2, 16, 3]);
+            let s = Model::lower(py, sampler, None, LowerOptions::default()).unwrap();
+            let inputs = PyDict::new(py);
+            let x = py
+                .import("jax.numpy")?
+                .call_method1("asarray", (start.iter().map(|r| r.to_vec()).collect::<Vec<_>>(),))?;
+            inputs.set_item("x", x.call_method1("astype", ("float32",))?)?;
+            let got: Vec<Vec<f64>> = s
+                .apply(py, PyDict::new(py).as_any(), inputs.as_any(), None, false)?
+                .get_item("y")?
+                .unwrap()
+                .call_method0("tolist")?
+                .extract()?;
+            for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
+                assert!((g - w).abs() < 1e-5, "ddim {got:?} vs {want:?}");
+            }
+            Ok(())
+        });
+    }
+
+    #[test]
+    fn ddim_with_a_perfect_denoiser_returns_the_sample() {
+        let abar = squared_cosine_alphas_cumprod(100);
+        let mut b = ModelBuilder::new("ddim_perfect");
+        let noise = b.input_f32("noise", vec![Dim::sym("batch", "B"), Dim::new("z", 3)]).unwrap();
+        let x0 = b.input_f32("x0", vec![Dim::sym("batch", "B"), Dim::new("z", 3)]).unwrap();
+        let mut perfect = |_: &mut ModelBuilder, _: &afro_dsl::Tensor, _: &afro_dsl::Tensor, _: bool| Ok(x0.clone());
+        let y = ddim_sample(&mut b, &noise, &abar, &DdimConfig::default(), &mut perfect).unwrap();
+        b.output("y", &y).unwrap();
+        with_py(|py| {
+            let m = Model::lower(py, b.finish().unwrap(), None, LowerOptions::default()).unwrap();
+            let jnp = py.import("jax.numpy")?;
+            let inputs = PyDict::new(py);
+            inputs.set_item("noise", jnp.call_method1("asarray", (vec![vec![2.0f32, -1.5, 0.3]],))?)?;
+            inputs.set_item("x0", jnp.call_method1("asarray", (vec![vec![0.25f32, -0.75, 0.5]],))?)?;
+            let y: Vec<Vec<f64>> = m
+                .apply(py, PyDict::new(py).as_any(), inputs.as_any(), None, false)?
+                .get_item("y")?
+                .unwrap()
+                .call_method0("tolist")?
+                .extract()?;
+            for (g, w) in y[0].iter().zip([0.25, -0.75, 0.5]) {
+                assert!((g - w).abs() < 1e-6, "{y:?}");
+            }
+            Ok(())
+        });
+    }
+}
