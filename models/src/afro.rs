@@ -12,9 +12,11 @@ use crate::idm::{idm, IdmConfig};
 use crate::pointnet::{dp3_pointnet, PointNetConfig};
 use crate::vicreg::{vicreg, VicregConfig};
 use afro_dsl::{DType, Dim, Graph, ModelBuilder, Result, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// What the IDM sees (paper ablation).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum IdmInput {
     /// z_{t+k} - z_t (AFRO).
     Difference,
@@ -23,13 +25,15 @@ pub enum IdmInput {
 }
 
 /// The prediction loss (paper ablation: VICReg -> MSE).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PredictionLoss {
     Vicreg,
     Mse,
 }
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AfroConfig {
     pub points: usize,
     pub encoder: PointNetConfig,

@@ -1,6 +1,7 @@
 //! Diffusion noise schedules and the forward (noising) process.
 
 use afro_dsl::{DType, Dim, ModelBuilder, Result, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// alpha-bar of the squared-cosine schedule (Nichol & Dhariwal 2021; diffusers' `squaredcos_cap_v2`):
 /// betas_i = min(1 - f((i+1)/T) / f(i/T), 0.999) with f(t) = cos((t + 0.008) / 1.008 * pi/2)^2,
@@ -49,7 +50,8 @@ pub fn add_noise(
 }
 
 /// What the denoiser predicts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Prediction {
     /// The clean sample x0 (AFRO/DP3 policies).
     Sample,
@@ -58,7 +60,8 @@ pub enum Prediction {
 }
 
 /// DDIM sampling (Song et al. 2021, eta = 0) with diffusers' defaults as DP3 configures them.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DdimConfig {
     pub train_steps: usize,
     pub inference_steps: usize,

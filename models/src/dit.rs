@@ -6,6 +6,7 @@
 //! at initialisation.
 
 use afro_dsl::{Activation, DType, Dim, Graph, Init, LinearInit, ModelBuilder, Result, SinCosOrder, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
 /// One DiT block on tokens `x [..., tok, hidden]` conditioned on `c [..., hidden]`.
 pub fn block(b: &mut ModelBuilder, name: &str, x: &Tensor, c: &Tensor, heads: usize) -> Result<Tensor> {
@@ -73,7 +74,8 @@ pub fn timestep_embedder(b: &mut ModelBuilder, name: &str, t: &Tensor, hidden: u
     })
 }
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FdmConfig {
     pub hidden: usize,
     pub depth: usize,

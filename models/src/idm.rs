@@ -2,8 +2,10 @@
 //! z_{t+k} - z_t (or on their concatenation, the paper's ablation).
 
 use afro_dsl::{Activation, Dim, LinearInit, ModelBuilder, Result, Tensor};
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct IdmConfig {
     pub hidden: Vec<usize>,
     /// Latent action size D_act.

@@ -9,3 +9,4 @@ pub mod idm;
 pub mod pointnet;
 pub mod unet;
 pub mod vicreg;
+pub mod zoo;

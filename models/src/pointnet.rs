@@ -3,8 +3,10 @@
 //! (`mlp.0`, `mlp.1` = LayerNorm, `mlp.3`, ..., `final_projection.0`, `final_projection.1`).
 
 use afro_dsl::{Dim, LinearInit, ModelBuilder, Result, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PointNetConfig {
     pub widths: Vec<usize>,
     pub out: usize,

@@ -9,8 +9,10 @@
 //! -> Conv1dBlock, plus a 1x1 conv residual when the channel count changes.
 
 use afro_dsl::{Activation, Dim, LinearInit, ModelBuilder, Result, SinCosOrder, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct UnetConfig {
     pub down_dims: Vec<usize>,
     pub kernel: usize,

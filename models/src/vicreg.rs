@@ -7,8 +7,10 @@
 //! (0, AFRO's reference code) or unbiased (1) variance inside the hinge.
 
 use afro_dsl::{DType, Dim, ModelBuilder, Result, SpecError, Tensor};
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct VicregConfig {
     pub inv_weight: f64,
     pub var_weight: f64,

@@ -370,3 +370,21 @@ mod policy {
         });
     }
 }
+
+#[test]
+fn the_shipped_afro_config_is_the_default_and_bad_keys_are_named() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/models/afro.toml");
+    let text = std::fs::read_to_string(path).unwrap();
+    let parsed: AfroConfig = toml::from_str(&text).unwrap();
+    assert_eq!(parsed, AfroConfig::default());
+    let ablation: AfroConfig =
+        toml::from_str("loss = \"mse\"\ninverse_consistency = false\n[idm]\nd_act = 64").unwrap();
+    assert_eq!(ablation.idm.d_act, 64);
+    assert_eq!(ablation.idm.hidden, vec![256, 128], "unset fields keep their defaults");
+    let g = afro_objective(&AfroConfig { inverse_consistency: false, ..small_afro() }).unwrap();
+    assert!(g.output("loss_bwd").is_none() && g.output("loss_fwd").is_some());
+    let e = afro_models::zoo::build("afro", Some("[fdm]\nheads = 3")).unwrap_err().to_string();
+    assert!(e.contains("3 heads do not divide 256 features"), "{e}");
+    let e = afro_models::zoo::build("afro", Some("idm_input = \"sum\"")).unwrap_err().to_string();
+    assert!(e.contains("unknown variant `sum`"), "{e}");
+}

@@ -22,7 +22,14 @@ pub enum EmitKind {
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// A TOML model file (see configs/models/).
-    pub spec: PathBuf,
+    #[arg(required_unless_present = "zoo", conflicts_with = "zoo")]
+    pub spec: Option<PathBuf>,
+    /// A model of the zoo instead of a file: afro, dp3_pointnet, unet, dit_block.
+    #[arg(long)]
+    pub zoo: Option<String>,
+    /// The zoo model's TOML config (e.g. configs/models/afro.toml; defaults when absent).
+    #[arg(long, requires = "zoo")]
+    pub config: Option<PathBuf>,
     #[arg(long, value_enum, default_value = "summary")]
     pub emit: EmitKind,
     /// Write the result here instead of standard output (required for export).
@@ -40,9 +47,21 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let spec = load_model_file(&a.spec)?;
+    let graph = match (&a.spec, &a.zoo) {
+        (Some(path), _) => load_model_file(path)?.graph,
+        (None, Some(name)) => {
+            let text = match &a.config {
+                Some(p) => {
+                    Some(std::fs::read_to_string(p).with_context(|| format!("cannot read config {}", p.display()))?)
+                }
+                None => None,
+            };
+            afro_models::zoo::build(name, text.as_deref())?
+        }
+        (None, None) => anyhow::bail!("give a model file or --zoo NAME"),
+    };
     if a.emit == EmitKind::Summary {
-        return write(&a.out, afro_dsl::summary(&spec.graph).as_bytes());
+        return write(&a.out, afro_dsl::summary(&graph).as_bytes());
     }
     if a.emit == EmitKind::Export && a.out.is_none() {
         anyhow::bail!("--emit export writes a binary artifact: give --out FILE");
@@ -54,7 +73,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     with_python(|py| {
         let outs: Vec<&str> = a.outputs.iter().map(String::as_str).collect();
-        let model = Model::lower(py, spec.graph, (!outs.is_empty()).then_some(&outs[..]), a.compute)?;
+        let model = Model::lower(py, graph, (!outs.is_empty()).then_some(&outs[..]), a.compute)?;
         match emit(py, &model, what, &dims_map(&a.dims))? {
             Emitted::Text(t) => write(&a.out, t.as_bytes()),
             Emitted::Bytes { data, description } => {
