@@ -7,6 +7,7 @@ pub mod diffusion;
 pub mod dit;
 pub mod idm;
 pub mod pointnet;
+pub mod policy;
 pub mod unet;
 pub mod vicreg;
 pub mod zoo;

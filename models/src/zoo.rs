@@ -7,7 +7,7 @@ use crate::unet::{conditional_unet1d, UnetConfig};
 use afro_dsl::{DType, Dim, Graph, ModelBuilder, Result, SpecError};
 use serde::de::DeserializeOwned;
 
-pub const NAMES: &[&str] = &["afro", "dp3_pointnet", "unet", "dit_block"];
+pub const NAMES: &[&str] = &["afro", "dp3_policy", "dp3_pointnet", "unet", "dit_block"];
 
 fn config<T: DeserializeOwned + Default>(name: &str, toml_text: Option<&str>) -> Result<T> {
     match toml_text {
@@ -20,6 +20,7 @@ fn config<T: DeserializeOwned + Default>(name: &str, toml_text: Option<&str>) ->
 pub fn build(name: &str, toml_text: Option<&str>) -> Result<Graph> {
     match name {
         "afro" => afro_objective(&config::<AfroConfig>(name, toml_text)?),
+        "dp3_policy" => crate::policy::policy_objective(&config(name, toml_text)?),
         "dp3_pointnet" => {
             let cfg: PointNetConfig = config(name, toml_text)?;
             let mut b = ModelBuilder::new("dp3_pointnet");

@@ -388,3 +388,40 @@ fn the_shipped_afro_config_is_the_default_and_bad_keys_are_named() {
     let e = afro_models::zoo::build("afro", Some("idm_input = \"sum\"")).unwrap_err().to_string();
     assert!(e.contains("unknown variant `sum`"), "{e}");
 }
+
+#[test]
+fn policy_objective_freezes_or_trains_the_encoder() {
+    use afro_models::policy::{policy_objective, EncoderMode, PolicyConfig};
+    use afro_models::unet::UnetConfig;
+    let small = |mode| PolicyConfig {
+        points: 16,
+        encoder_mode: mode,
+        unet: UnetConfig { down_dims: vec![16, 32], kernel: 5, groups: 8, step_embed: 16 },
+        ..PolicyConfig::default()
+    };
+    let scratch = policy_objective(&small(EncoderMode::Scratch)).unwrap();
+    assert!(scratch.trainable_params().iter().any(|n| n.starts_with("encoder.")));
+    let g = policy_objective(&small(EncoderMode::Frozen)).unwrap();
+    assert!(g.trainable_params().iter().all(|n| !n.starts_with("encoder.")));
+    assert!(g.trainable_params().iter().any(|n| n.starts_with("unet.")) && g.trainable_params().contains(&"state_mlp.0.weight"));
+    let bad = policy_objective(&PolicyConfig { horizon: 6, ..PolicyConfig::default() }).unwrap_err().to_string();
+    assert!(bad.contains("horizon 6 must be divisible by 2^(levels-1)"), "{bad}");
+    with_py(|py| {
+        let opt = afro_dsl::OptimizerSpec::afro_default(100, 1);
+        let step = TrainStep::new(py, g.clone(), "loss", &opt, LowerOptions::default()).unwrap();
+        let model = Model::lower(py, g.clone(), None, LowerOptions::default()).unwrap();
+        let params = model.init(py, 0)?;
+        let enc = |p: &Bound<'_, PyAny>| -> PyResult<Vec<f64>> {
+            p.get_item("encoder.mlp.0.weight")?.call_method0("ravel")?.call_method0("tolist")?.extract()
+        };
+        let before = enc(params.as_any())?;
+        let batch = example_inputs(py, &model, &BTreeMap::from([("B".to_string(), 4)]), 2)?;
+        let state = step.init_state(py, params.as_any())?;
+        let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+        let (p, _, m) = step.step(py, params.into_any(), state, batch.as_any(), &rng)?;
+        let loss: f64 = m.get_item("loss")?.unwrap().extract()?;
+        assert!(loss.is_finite() && loss > 0.0);
+        assert_eq!(enc(&p)?, before, "a frozen encoder is untouched");
+        Ok(())
+    })
+}
