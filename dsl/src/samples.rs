@@ -15,7 +15,7 @@ pub fn mlp() -> Result<Graph> {
     let target = b.input_f32("target", vec![Dim::sym("batch", "B"), Dim::new("out", 10)])?;
     let widths = [Dim::new("hidden", 64), Dim::new("hidden", 64), Dim::new("out", 10)];
     let pred = b.mlp("net", &x, &widths, Activation::Gelu, false, LinearInit::Torch)?;
-    let loss = b.mse(&pred, &target)?;
+    let loss = b.scoped("loss", |b| b.mse(&pred, &target))?;
     b.output("pred", &pred)?;
     b.output("loss", &loss)?;
     b.finish()

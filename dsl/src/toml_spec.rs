@@ -362,6 +362,21 @@ fn lookup(values: &HashMap<String, Tensor>, name: &str, what: &str) -> Result<Te
     })
 }
 
+/// Runs a parameter-free layer inside the scope of its whole (dotted) name, so messages name the layer.
+fn in_layer_scope(
+    b: &mut ModelBuilder,
+    name: &str,
+    f: &mut dyn FnMut(&mut ModelBuilder) -> Result<Tensor>,
+) -> Result<Tensor> {
+    match name.split_once('.') {
+        None => b.scoped(name, |b| f(b)),
+        Some((head, rest)) => {
+            let rest = rest.to_string();
+            b.scoped(head, |b| in_layer_scope(b, &rest, f))
+        }
+    }
+}
+
 /// Runs `f` inside the scopes named by the dotted `name`, passing the last part as the layer's own name.
 fn in_scopes(
     b: &mut ModelBuilder,
@@ -396,14 +411,14 @@ fn build_layer(
         t.remove("op");
         let l: UnaryLayer = from_table(t, &what)?;
         let x = get(&l.input)?;
-        return in_scopes(b, name, &mut |b, _| b.unary(u, &x));
+        return in_layer_scope(b, name, &mut |b| b.unary(u, &x));
     }
     if let Ok(op) = toml::Value::String(op_name.clone()).try_into::<BinaryOp>() {
         let mut t = table;
         t.remove("op");
         let l: BinaryLayer = from_table(t, &what)?;
         let (x, y) = (get(&l.inputs[0])?, get(&l.inputs[1])?);
-        return in_scopes(b, name, &mut |b, _| b.binary(op, &x, &y));
+        return in_layer_scope(b, name, &mut |b| b.binary(op, &x, &y));
     }
 
     let layer: Layer = from_table(table, &what)?;
@@ -444,7 +459,7 @@ fn build_layer(
         }
         Layer::Attention { q, k, v, heads, causal } => {
             let (q, k, v) = (get(&q)?, get(&k)?, get(&v)?);
-            in_scopes(b, name, &mut |b, _| b.attention(&q, &k, &v, heads, causal))
+            in_layer_scope(b, name, &mut |b| b.attention(&q, &k, &v, heads, causal))
         }
         Layer::Param { shape, init, dtype } => {
             let (dims, dtype) = (parse_dims(&shape, &what)?, parse_dtype(&dtype, &what)?);
@@ -452,20 +467,20 @@ fn build_layer(
         }
         Layer::Scale { input, by } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.scale(&x, by))
+            in_layer_scope(b, name, &mut |b| b.scale(&x, by))
         }
         Layer::Shift { input, by } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.shift(&x, by))
+            in_layer_scope(b, name, &mut |b| b.shift(&x, by))
         }
         Layer::Matmul { inputs } => {
             let (x, y) = (get(&inputs[0])?, get(&inputs[1])?);
-            in_scopes(b, name, &mut |b, _| b.matmul(&x, &y))
+            in_layer_scope(b, name, &mut |b| b.matmul(&x, &y))
         }
         Layer::Einsum { inputs, out } => {
             let (x, y) = (get(&inputs[0])?, get(&inputs[1])?);
             let out: Vec<&str> = out.iter().map(String::as_str).collect();
-            in_scopes(b, name, &mut |b, _| b.einsum(&x, &y, &out))
+            in_layer_scope(b, name, &mut |b| b.einsum(&x, &y, &out))
         }
         Layer::Reduce { input, kind, dims, ddof } => {
             let x = get(&input)?;
@@ -482,70 +497,70 @@ fn build_layer(
                 }
             };
             let dims: Vec<&str> = dims.iter().map(String::as_str).collect();
-            in_scopes(b, name, &mut |b, _| b.reduce(kind, &x, &dims))
+            in_layer_scope(b, name, &mut |b| b.reduce(kind, &x, &dims))
         }
         Layer::Softmax { input, dim } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.softmax(&x, &dim))
+            in_layer_scope(b, name, &mut |b| b.softmax(&x, &dim))
         }
         Layer::Concat { inputs, dim } => {
             let xs = inputs.iter().map(|n| get(n)).collect::<Result<Vec<_>>>()?;
             let refs: Vec<&Tensor> = xs.iter().collect();
-            in_scopes(b, name, &mut |b, _| b.concat(&refs, &dim))
+            in_layer_scope(b, name, &mut |b| b.concat(&refs, &dim))
         }
         Layer::Slice { input, dim, start, len } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.slice(&x, &dim, start, len))
+            in_layer_scope(b, name, &mut |b| b.slice(&x, &dim, start, len))
         }
         Layer::Reshape { input, dims } => {
             let (x, dims) = (get(&input)?, parse_dims(&dims, &what)?);
-            in_scopes(b, name, &mut |b, _| b.reshape(&x, dims.clone()))
+            in_layer_scope(b, name, &mut |b| b.reshape(&x, dims.clone()))
         }
         Layer::Transpose { input, order } => {
             let x = get(&input)?;
             let order: Vec<&str> = order.iter().map(String::as_str).collect();
-            in_scopes(b, name, &mut |b, _| b.transpose(&x, &order))
+            in_layer_scope(b, name, &mut |b| b.transpose(&x, &order))
         }
         Layer::BroadcastTo { input, dims } => {
             let (x, dims) = (get(&input)?, parse_dims(&dims, &what)?);
-            in_scopes(b, name, &mut |b, _| b.broadcast_to(&x, dims.clone()))
+            in_layer_scope(b, name, &mut |b| b.broadcast_to(&x, dims.clone()))
         }
         Layer::Gather { input, indices, dim } => {
             let (x, i) = (get(&input)?, get(&indices)?);
-            in_scopes(b, name, &mut |b, _| b.gather(&x, &i, &dim))
+            in_layer_scope(b, name, &mut |b| b.gather(&x, &i, &dim))
         }
         Layer::TopK { input, dim, k, largest, out_dim } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.top_k(&x, &dim, k, largest, &out_dim))
+            in_layer_scope(b, name, &mut |b| b.top_k(&x, &dim, k, largest, &out_dim))
         }
         Layer::Sinusoidal { input, dim, max_period, order, shift } => {
             let (x, dim) = (get(&input)?, parse_dim(&dim, &what)?);
             let op = Op::Sinusoidal { dim, max_period, order, shift };
-            in_scopes(b, name, &mut |b, _| b.apply(op.clone(), &[&x]))
+            in_layer_scope(b, name, &mut |b| b.apply(op.clone(), &[&x]))
         }
         Layer::StopGradient { input } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.stop_gradient(&x))
+            in_layer_scope(b, name, &mut |b| b.stop_gradient(&x))
         }
         Layer::Cast { input, dtype } => {
             let (x, dtype) = (get(&input)?, parse_dtype(&dtype, &what)?);
-            in_scopes(b, name, &mut |b, _| b.cast(&x, dtype))
+            in_layer_scope(b, name, &mut |b| b.cast(&x, dtype))
         }
         Layer::RandomNormal { dims, dtype } => {
             let (dims, dtype) = (parse_dims(&dims, &what)?, parse_dtype(&dtype, &what)?);
-            in_scopes(b, name, &mut |b, _| b.random_normal(dims.clone(), dtype))
+            in_layer_scope(b, name, &mut |b| b.random_normal(dims.clone(), dtype))
         }
         Layer::RandomInt { dims, low, high } => {
             let dims = parse_dims(&dims, &what)?;
-            in_scopes(b, name, &mut |b, _| b.random_int(dims.clone(), low, high))
+            in_layer_scope(b, name, &mut |b| b.random_int(dims.clone(), low, high))
         }
         Layer::Dropout { input, rate } => {
             let x = get(&input)?;
-            in_scopes(b, name, &mut |b, _| b.dropout(&x, rate))
+            in_layer_scope(b, name, &mut |b| b.dropout(&x, rate))
         }
         Layer::Mse { inputs } => {
             let (x, y) = (get(&inputs[0])?, get(&inputs[1])?);
-            in_scopes(b, name, &mut |b, _| b.mse(&x, &y))
+            in_layer_scope(b, name, &mut |b| b.mse(&x, &y))
         }
     }
 }

@@ -150,8 +150,9 @@ pub struct Call<'a, 'py> {
 }
 
 impl<'py> Call<'_, 'py> {
+    /// The dtype a declared dtype computes in: f32 follows the compute option; explicit others stay.
     fn dt(&self, d: DType) -> DType {
-        if d.is_float() {
+        if d == DType::F32 {
             self.opts.compute
         } else {
             d
@@ -194,6 +195,14 @@ impl<'py> Call<'_, 'py> {
                 return Err(PyKeyError::new_err(format!("model `{}` needs input `{name}` ({ty})", g.name)));
             };
             b.bind(&format!("input `{name}`"), ty, &shape_of(&x)?)?;
+        }
+        // Inputs given but not needed still bind symbols (a symbol may be fixed only by them).
+        for (name, id) in &g.inputs {
+            if !self.plan.inputs.contains(name) {
+                if let Some(x) = self.inputs.get_item(name)? {
+                    b.bind(&format!("input `{name}`"), &g.node(*id).ty, &shape_of(&x)?)?;
+                }
+            }
         }
         let mut vals: Vec<Option<Bound<'py, PyAny>>> = vec![None; g.nodes.len()];
         for (i, node) in g.nodes.iter().enumerate() {
@@ -340,18 +349,16 @@ impl<'py> Call<'_, 'py> {
                 }
             }
             Op::Conv1d { stride, padding, dilation, .. } => {
-                self.conv(a, ty, b, *stride, (*padding, *padding), 1, *dilation, false)?
+                self.conv(a, ty, b, *stride, (*padding as i64, *padding as i64), 1, *dilation, false)?
             }
             Op::ConvTranspose1d { stride, padding, output_padding, dilation, .. } => {
                 let k = b.size(&in_ty(1).dims[2])?;
                 let edge = dilation * (k - 1);
-                // PyTorch's transposed conv = conv over the stride-dilated input with the flipped kernel.
+                // PyTorch's transposed conv = conv over the stride-dilated input with the flipped kernel;
+                // padding beyond the kernel span becomes negative padding (cropping), which lax accepts.
                 let lo = edge as i64 - *padding as i64;
                 let hi = lo + *output_padding as i64;
-                if lo < 0 {
-                    return Err(value_err(format!("padding {padding} exceeds dilation*(kernel-1) = {edge}")));
-                }
-                self.conv(a, ty, b, 1, (lo as usize, hi as usize), *stride, *dilation, true)?
+                self.conv(a, ty, b, 1, (lo, hi), *stride, *dilation, true)?
             }
             Op::Attention { heads, causal } => self.attention(a, in_ty(0), in_ty(1), in_ty(2), b, *heads, *causal)?,
             Op::Concat { dim } => {
@@ -515,7 +522,7 @@ impl<'py> Call<'_, 'py> {
         out_ty: &TensorType,
         b: &Bindings,
         stride: usize,
-        pad: (usize, usize),
+        pad: (i64, i64),
         lhs_dilation: usize,
         rhs_dilation: usize,
         transpose: bool,

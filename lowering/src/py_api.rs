@@ -15,17 +15,16 @@ use std::path::Path;
 
 fn to_py(e: LoweringError) -> PyErr {
     match e {
+        // Problems with what the caller asked for are ValueErrors; environment and Python failures are not.
         LoweringError::Spec(s) => PyValueError::new_err(s.to_string()),
+        LoweringError::Other(m) => PyValueError::new_err(m),
         other => PyRuntimeError::new_err(other.to_string()),
     }
 }
 
 fn load(spec: &str) -> PyResult<ModelSpec> {
-    let r = if spec.trim_end().ends_with(".toml") && Path::new(spec).exists() {
-        load_model_file(Path::new(spec))
-    } else {
-        parse_model(spec)
-    };
+    let looks_like_path = spec.trim_end().ends_with(".toml") && !spec.contains('\n');
+    let r = if looks_like_path { load_model_file(Path::new(spec)) } else { parse_model(spec) };
     r.map_err(|e| PyValueError::new_err(e.to_string()))
 }
 
@@ -87,7 +86,8 @@ impl PyModel {
         self.model.apply_fn.clone_ref(py)
     }
 
-    /// Times the graph was traced by any callable of this model.
+    /// Times the graph was traced by this model's apply and init callables (a loss or train step built from
+    /// the model has its own counter).
     #[getter]
     fn trace_count(&self) -> usize {
         self.model.trace_count()

@@ -67,9 +67,13 @@ pub fn policy_objective(cfg: &PolicyConfig) -> Result<Graph> {
     b.example_dim("B", 128);
     let bd = Dim::sym("batch", "B");
     let steps = Dim::new("obs_steps", cfg.obs_steps);
-    let pc = b.input_f32("point_cloud", vec![bd.clone(), steps.clone(), Dim::new("points", cfg.points), Dim::new("xyz", 3)])?;
+    let pc = b.input_f32(
+        "point_cloud",
+        vec![bd.clone(), steps.clone(), Dim::new("points", cfg.points), Dim::new("xyz", 3)],
+    )?;
     let pos = b.input_f32("agent_pos", vec![bd.clone(), steps.clone(), Dim::new("state", cfg.state_dim)])?;
-    let action = b.input_f32("action", vec![bd.clone(), Dim::new("horizon", cfg.horizon), Dim::new("act", cfg.action_dim)])?;
+    let action =
+        b.input_f32("action", vec![bd.clone(), Dim::new("horizon", cfg.horizon), Dim::new("act", cfg.action_dim)])?;
 
     let z = match cfg.encoder_mode {
         EncoderMode::Frozen => {

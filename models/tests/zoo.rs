@@ -403,7 +403,10 @@ fn policy_objective_freezes_or_trains_the_encoder() {
     assert!(scratch.trainable_params().iter().any(|n| n.starts_with("encoder.")));
     let g = policy_objective(&small(EncoderMode::Frozen)).unwrap();
     assert!(g.trainable_params().iter().all(|n| !n.starts_with("encoder.")));
-    assert!(g.trainable_params().iter().any(|n| n.starts_with("unet.")) && g.trainable_params().contains(&"state_mlp.0.weight"));
+    assert!(
+        g.trainable_params().iter().any(|n| n.starts_with("unet."))
+            && g.trainable_params().contains(&"state_mlp.0.weight")
+    );
     let bad = policy_objective(&PolicyConfig { horizon: 6, ..PolicyConfig::default() }).unwrap_err().to_string();
     assert!(bad.contains("horizon 6 must be divisible by 2^(levels-1)"), "{bad}");
     with_py(|py| {

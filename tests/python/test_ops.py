@@ -4,6 +4,7 @@ The lowered graph runs in f32; references are computed in float64 from the defin
 over kernel taps, per-head attention loops, reshape-based GroupNorm, argsort top-k, ...), so the error
 measured is the f32 rounding of the lowering (tolerance 1e-6 relative to max|reference| unless noted).
 """
+import functools
 import math
 
 import jax
@@ -56,15 +57,24 @@ UNARY = {
 POSITIVE_ONLY = {"log", "sqrt", "rsqrt"}
 
 
+# The elementwise families are many small graphs; each family is lowered as ONE model with one output per
+# case (compiled once per module), and each parametrized test checks its own output.
+
+
+@functools.lru_cache(maxsize=None)
+def _unary_model():
+    layers = [{"name": op, "op": op, "input": "xp" if op in POSITIVE_ONLY else "x"} for op in sorted(UNARY)]
+    b = build(layers, {"x": ["batch:B", "feat:5", "len:7"], "xp": ["batch:B", "feat:5", "len:7"]},
+              {op: op for op in UNARY}, sizes={"B": 3}, positive={"xp"})
+    b.inputs["x"] = b.inputs["x"] * 3.0  # cover the tails too (|x| up to ~10)
+    return b, run(b)
+
+
 @pytest.mark.parametrize("op", sorted(UNARY))
 def test_unary(op):
-    b = build([{"name": "y", "op": op, "input": "x"}], {"x": ["batch:B", "feat:5", "len:7"]}, "y",
-              sizes={"B": 3}, positive={"x"} if op in POSITIVE_ONLY else ())
-    x = b.inputs["x"]
-    if op not in POSITIVE_ONLY:
-        x = x * 3.0  # cover the tails too (|x| up to ~10)
-        b.inputs["x"] = x
-    out = run(b)["y"]
+    b, outs = _unary_model()
+    x = b.inputs["xp" if op in POSITIVE_ONLY else "x"]
+    out = outs[op]
     assert out.dtype == np.float32 and out.shape == x.shape
     assert_close(out, UNARY[op](f64(x)), what=op)
 
@@ -90,15 +100,32 @@ BINARY = {
 }
 
 
+BSHAPES = {"same": ["batch:B", "r:3", "c:4"], "trailing": ["c:4"], "size1": ["r:3", "one:1"]}
+POSITIVE_BINARY = {"div", "pow"}
+
+
+@functools.lru_cache(maxsize=None)
+def _binary_model():
+    inputs = {"a": ["batch:B", "r:3", "c:4"], "ap": ["batch:B", "r:3", "c:4"]}
+    for k, shape in BSHAPES.items():
+        inputs[f"b_{k}"] = shape
+        inputs[f"bp_{k}"] = shape
+    layers = []
+    for op in sorted(BINARY):
+        p = "p" if op in POSITIVE_BINARY else ""
+        layers += [{"name": f"{op}_{k}", "op": op, "inputs": [f"a{p}", f"b{p}_{k}"]} for k in BSHAPES]
+    b = build(layers, inputs, {l["name"]: l["name"] for l in layers},
+              positive={"ap"} | {f"bp_{k}" for k in BSHAPES})
+    return b, run(b)
+
+
 @pytest.mark.parametrize("op", sorted(BINARY))
-@pytest.mark.parametrize("bshape", [["batch:B", "r:3", "c:4"], ["c:4"], ["r:3", "one:1"]],
-                         ids=["same", "trailing", "size1"])
+@pytest.mark.parametrize("bshape", sorted(BSHAPES))
 def test_binary(op, bshape):
-    positive = {"a", "b"} if op in ("div", "pow") else ()
-    b = build([{"name": "y", "op": op, "inputs": ["a", "b"]}],
-              {"a": ["batch:B", "r:3", "c:4"], "b": bshape}, "y", positive=positive)
-    a_, b_ = f64(b.inputs["a"]), f64(b.inputs["b"])
-    out = run(b)["y"]
+    b, outs = _binary_model()
+    p = "p" if op in POSITIVE_BINARY else ""
+    a_, b_ = f64(b.inputs[f"a{p}"]), f64(b.inputs[f"b{p}_{bshape}"])
+    out = outs[f"{op}_{bshape}"]
     assert out.shape == (2, 3, 4)
     assert_close(out, BINARY[op](a_, b_), what=op)
 
@@ -143,20 +170,29 @@ def test_linear(bias, xshape):
 ACTS = {k: UNARY[k] for k in ("relu", "gelu", "gelu_tanh", "silu", "mish", "tanh", "sigmoid")}
 
 
+@functools.lru_cache(maxsize=None)
+def _mlp_model():
+    layers = [{"name": f"net_{a}_{int(f)}", "op": "mlp", "input": "x", "widths": ["h:6", "h:6", "o:3"],
+               "activation": a, "final_activation": f} for a in sorted(ACTS) for f in (False, True)]
+    b = build(layers, {"x": ["batch:B", "feat:4"]}, {l["name"]: l["name"] for l in layers}, sizes={"B": 5})
+    return b, run(b)
+
+
 @pytest.mark.parametrize("activation", sorted(ACTS))
 @pytest.mark.parametrize("final_activation", [False, True])
 def test_mlp(activation, final_activation):
-    b = build([{"name": "net", "op": "mlp", "input": "x", "widths": ["h:6", "h:6", "o:3"],
-                "activation": activation, "final_activation": final_activation}],
-              {"x": ["batch:B", "feat:4"]}, "net", sizes={"B": 5})
+    b, outs = _mlp_model()
+    net = f"net_{activation}_{int(final_activation)}"
     p = {k: f64(v) for k, v in b.params.items()}
+    assert [k for k in sorted(p) if k.startswith(net + ".")] == [f"{net}.{i}.{t}" for i in (0, 2, 4)
+                                                                  for t in ("bias", "weight")]
     act = ACTS[activation]
     h = f64(b.inputs["x"])
     for i, idx in enumerate((0, 2, 4)):
-        h = _linear(h, p[f"net.{idx}.weight"], p[f"net.{idx}.bias"])
+        h = _linear(h, p[f"{net}.{idx}.weight"], p[f"{net}.{idx}.bias"])
         if i < 2 or final_activation:
             h = act(h)
-    assert_close(run(b)["y"], h, what=activation)
+    assert_close(outs[net], h, what=activation)
 
 
 def test_mlp_default_activation_is_relu():
@@ -193,6 +229,22 @@ def test_layer_norm(affine, dim, axis, eps):
     else:
         assert b.params == {}
     assert_close(run(b)["y"], y)
+
+
+@pytest.mark.parametrize("op,fields", [("layer_norm", {"dim": "len"}), ("group_norm", {"groups": 1})])
+def test_norm_default_eps_is_1e5(op, fields):
+    # Inputs with variance ~1e-5, where eps matters: the result must use eps = 1e-5 exactly.
+    b = one_layer(op, ["ch:1", "len:8"], **fields)
+    x = f64(b.inputs["x"]) * 3e-3
+    b.inputs["x"] = x.astype(np.float32)
+    x = f64(b.inputs["x"])
+    w, bias = f64(b.params["y.weight"]), f64(b.params["y.bias"])
+    shape = (1, -1) if op == "layer_norm" else (-1, 1)
+    m, v = x.mean(), x.var()
+    y = (x - m) / np.sqrt(v + 1e-5) * w.reshape(shape) + bias.reshape(shape)
+    assert_close(run(b)["y"], y)
+    wrong = (x - m) / np.sqrt(v + 1e-6) * w.reshape(shape) + bias.reshape(shape)
+    assert not np.allclose(run(b)["y"], wrong, rtol=1e-3)
 
 
 @pytest.mark.parametrize("groups", [1, 2, 3, 6])
@@ -250,54 +302,76 @@ def _conv_transpose1d(x, w, bias, stride, padding, output_padding):
     return y + bias[None, :, None]
 
 
-# Tolerance 1e-5 for the convolutions: XLA's conv sums c_in*k products in its own order (and, for the
-# transposed conv, over a zero-dilated input), a different f32 summation than the reference's.
-CONV_TOL = 1e-5
+# XLA's conv sums the c_in*k products in its own order (for the transposed conv over a zero-dilated input),
+# unlike the float64 reference; these small reductions still stay below 1e-6 (observed <= ~5e-7).
+CONV_TOL = 1e-6
 
 
-@pytest.mark.parametrize("kernel,stride,padding", [(3, 1, 0), (3, 2, 1), (5, 2, 2), (1, 1, 0), (4, 3, 0)])
-@pytest.mark.parametrize("lead", [["batch:B"], [], ["batch:B", "grp:2"]], ids=["batched", "unbatched", "rank4"])
+LEADS = {"batched": ["batch:B"], "unbatched": [], "rank4": ["batch:B", "grp:2"]}
+CONV_CASES = [(3, 1, 0), (3, 2, 1), (5, 2, 2), (1, 1, 0), (4, 3, 0)]
+CONVT_CASES = [(3, 1, 0, 0), (4, 2, 1, 0), (3, 2, 1, 1), (5, 3, 2, 2), (2, 2, 0, 1), (1, 1, 0, 0)]
+
+
+def _case_name(prefix, case, lead):
+    return prefix + "_" + "_".join(map(str, case)) + "_" + lead
+
+
+@functools.lru_cache(maxsize=None)
+def _conv_model(transpose):
+    length = 6 if transpose else 11
+    inputs = {f"x_{lead}": dims + ["ch:3", f"len:{length}"] for lead, dims in LEADS.items()}
+    layers = []
+    for case in CONVT_CASES if transpose else CONV_CASES:
+        for lead in LEADS:
+            layer = {"name": _case_name("conv", case, lead), "op": "conv_transpose1d" if transpose else "conv1d",
+                     "input": f"x_{lead}", "out": "c:4" if transpose else "c:5", "kernel": case[0],
+                     "stride": case[1], "padding": case[2], "out_length": "len2"}
+            if transpose:
+                layer["output_padding"] = case[3]
+            layers.append(layer)
+    b = build(layers, inputs, {l["name"]: l["name"] for l in layers}, sizes={"B": 2})
+    return b, run(b)
+
+
+@pytest.mark.parametrize("kernel,stride,padding", CONV_CASES)
+@pytest.mark.parametrize("lead", sorted(LEADS))
 def test_conv1d(kernel, stride, padding, lead):
+    b, outs = _conv_model(False)
     length = 11
     l_out = (length + 2 * padding - kernel) // stride + 1
-    b = build([{"name": "conv", "op": "conv1d", "input": "x", "out": "c:5", "kernel": kernel,
-                "stride": stride, "padding": padding, "out_length": "len2"}],
-              {"x": lead + ["ch:3", f"len:{length}"]}, "conv", sizes={"B": 2})
-    w, bias = f64(b.params["conv.weight"]), f64(b.params["conv.bias"])
+    name = _case_name("conv", (kernel, stride, padding), lead)
+    w, bias = f64(b.params[f"{name}.weight"]), f64(b.params[f"{name}.bias"])
     assert w.shape == (5, 3, kernel) and bias.shape == (5,)
-    x = f64(b.inputs["x"])
+    x = f64(b.inputs[f"x_{lead}"])
     ref = _conv1d(x.reshape((-1, 3, length)), w, bias, stride, padding)
-    out = run(b)["y"]
+    out = outs[name]
     assert out.shape == x.shape[:-2] + (5, l_out)
     assert_close(out, ref.reshape(out.shape), CONV_TOL)
 
 
-@pytest.mark.parametrize("kernel,stride,padding,output_padding",
-                         [(3, 1, 0, 0), (4, 2, 1, 0), (3, 2, 1, 1), (5, 3, 2, 2), (2, 2, 0, 1), (1, 1, 0, 0)])
-@pytest.mark.parametrize("lead", [["batch:B"], []], ids=["batched", "unbatched"])
+@pytest.mark.parametrize("kernel,stride,padding,output_padding", CONVT_CASES)
+@pytest.mark.parametrize("lead", sorted(LEADS))
 def test_conv_transpose1d(kernel, stride, padding, output_padding, lead):
+    b, outs = _conv_model(True)
     length = 6
     l_out = (length - 1) * stride - 2 * padding + (kernel - 1) + output_padding + 1
-    b = build([{"name": "up", "op": "conv_transpose1d", "input": "x", "out": "c:4", "kernel": kernel,
-                "stride": stride, "padding": padding, "output_padding": output_padding, "out_length": "len2"}],
-              {"x": lead + ["ch:3", f"len:{length}"]}, "up", sizes={"B": 2})
-    w, bias = f64(b.params["up.weight"]), f64(b.params["up.bias"])
+    name = _case_name("conv", (kernel, stride, padding, output_padding), lead)
+    w, bias = f64(b.params[f"{name}.weight"]), f64(b.params[f"{name}.bias"])
     assert w.shape == (3, 4, kernel) and bias.shape == (4,)
-    x = f64(b.inputs["x"])
+    x = f64(b.inputs[f"x_{lead}"])
     ref = _conv_transpose1d(x.reshape((-1, 3, length)), w, bias, stride, padding, output_padding)
-    out = run(b)["y"]
+    out = outs[name]
     assert out.shape == x.shape[:-2] + (4, l_out)
     assert_close(out, ref.reshape(out.shape), CONV_TOL)
 
 
-@pytest.mark.xfail(strict=True, reason="conv_transpose1d with padding > kernel-1 passes the spec check "
-                   "(PyTorch allows it) but the lowering raises 'padding 2 exceeds dilation*(kernel-1)'")
 def test_conv_transpose1d_padding_beyond_kernel():
-    # PyTorch: ConvTranspose1d(3, 4, kernel_size=2, stride=3, padding=2) on length 6 -> length 14.
+    # PyTorch: ConvTranspose1d(3, 4, kernel_size=2, stride=3, padding=2) on length 6 -> (6-1)*3 - 4 + 1 + 1 = 13.
     b = build([{"name": "up", "op": "conv_transpose1d", "input": "x", "out": "c:4", "kernel": 2,
                 "stride": 3, "padding": 2, "out_length": "len2"}], {"x": ["batch:B", "ch:3", "len:6"]}, "up")
     ref = _conv_transpose1d(f64(b.inputs["x"]), f64(b.params["up.weight"]), f64(b.params["up.bias"]), 3, 2, 0)
-    assert ref.shape[-1] == 14
+    assert ref.shape[-1] == 13
+    assert b.model.param_specs()[0][1] == [3, 4, 2]  # the spec is accepted
     assert_close(run(b)["y"], ref, CONV_TOL)
 
 
@@ -333,23 +407,36 @@ def _attention(q, k, v, heads, causal=False):
     return out
 
 
-# Tolerance 1e-5 for attention: the lowering's einsums and softmax (max-shifted, f32) sum the head
-# dimension and the keys in another order than the loops here; observed errors are a few 1e-7.
-ATT_TOL = 1e-5
+# The lowering's einsums and softmax (max-shifted, f32) sum the head dimension and the keys in another order
+# than the loops here; with these sizes the error stays below 1e-6 (observed a few 1e-7).
+ATT_TOL = 1e-6
+
+
+ATT_KV = {"square": (5, 8), "rect": (3, 4)}  # (Tk, Ev); Tq = 5, E = 8
+
+
+@functools.lru_cache(maxsize=None)
+def _attention_model():
+    inputs = {"q": ["batch:B", "tq:5", "e:8"]}
+    for kv, (tk, ev) in ATT_KV.items():
+        inputs[f"k_{kv}"] = ["batch:B", f"tk:{tk}", "e:8"]
+        inputs[f"v_{kv}"] = ["batch:B", f"tk:{tk}", f"ev:{ev}"]
+    layers = [{"name": f"att_{h}_{int(c)}_{kv}", "op": "attention", "q": "q", "k": f"k_{kv}", "v": f"v_{kv}",
+               "heads": h, "causal": c} for h in (1, 2, 4) for c in (False, True) for kv in ATT_KV]
+    b = build(layers, inputs, {l["name"]: l["name"] for l in layers}, sizes={"B": 2})
+    for n in b.inputs:
+        b.inputs[n] = b.inputs[n] * np.float32(1.5)
+    return b, run(b)
 
 
 @pytest.mark.parametrize("heads", [1, 2, 4])
 @pytest.mark.parametrize("causal", [False, True])
-@pytest.mark.parametrize("tk,ev", [(5, 8), (3, 4)], ids=["square", "rect"])
-def test_attention(heads, causal, tk, ev):
-    b = build([{"name": "att", "op": "attention", "q": "q", "k": "k", "v": "v", "heads": heads, "causal": causal}],
-              {"q": ["batch:B", "tq:5", "e:8"], "k": ["batch:B", "tk:%d" % tk, "e:8"],
-               "v": ["batch:B", "tk:%d" % tk, "ev:%d" % ev]}, "att", sizes={"B": 2})
-    q, k, v = (f64(b.inputs[n]) * 1.5 for n in "qkv")
-    b.inputs.update({n: a.astype(np.float32) for n, a in zip("qkv", (q, k, v))})
-    q, k, v = (f64(b.inputs[n]) for n in "qkv")
-    out = run(b)["y"]
-    assert out.shape == (2, 5, ev)
+@pytest.mark.parametrize("kv", sorted(ATT_KV))
+def test_attention(heads, causal, kv):
+    b, outs = _attention_model()
+    q, k, v = (f64(b.inputs[n]) for n in ("q", f"k_{kv}", f"v_{kv}"))
+    out = outs[f"att_{heads}_{int(causal)}_{kv}"]
+    assert out.shape == (2, 5, ATT_KV[kv][1])
     assert_close(out, _attention(q, k, v, heads, causal), ATT_TOL)
 
 
@@ -453,17 +540,28 @@ REDUCE = {
 }
 
 
-@pytest.mark.parametrize("kind", sorted(REDUCE))
-@pytest.mark.parametrize("dims,axes", [(["b"], (1,)), (["a", "c"], (0, 2)), (["a", "b", "c"], (0, 1, 2))])
-@pytest.mark.parametrize("ddof", [0, 1])
+REDUCE_KINDS = [(k, 0) for k in sorted(REDUCE)] + [("var", 1)]
+REDUCE_DIMS = [(["b"], (1,)), (["a", "c"], (0, 2)), (["a", "b", "c"], (0, 1, 2))]
+
+
+@functools.lru_cache(maxsize=None)
+def _reduce_model():
+    layers = []
+    for kind, ddof in REDUCE_KINDS:
+        for dims, _ in REDUCE_DIMS:
+            layer = {"name": f"{kind}{ddof}_{''.join(dims)}", "op": "reduce", "input": "x", "kind": kind, "dims": dims}
+            if kind == "var":
+                layer["ddof"] = ddof
+            layers.append(layer)
+    b = build(layers, {"x": ["a:3", "b:4", "c:5"]}, {l["name"]: l["name"] for l in layers})
+    return b, run(b)
+
+
+@pytest.mark.parametrize("kind,ddof", REDUCE_KINDS)
+@pytest.mark.parametrize("dims,axes", REDUCE_DIMS)
 def test_reduce(kind, dims, axes, ddof):
-    if ddof and kind != "var":
-        pytest.skip("ddof only matters for var")
-    layer = {"name": "y", "op": "reduce", "input": "x", "kind": kind, "dims": dims}
-    if kind == "var":
-        layer["ddof"] = ddof
-    b = build([layer], {"x": ["a:3", "b:4", "c:5"]}, "y")
-    out = run(b)["y"]
+    b, outs = _reduce_model()
+    out = outs[f"{kind}{ddof}_{''.join(dims)}"]
     ref = REDUCE[kind](f64(b.inputs["x"]), axes, ddof)
     assert out.shape == np.shape(ref)
     assert_close(out, ref, what=kind)
@@ -580,6 +678,15 @@ def test_gather_batched():
     np.testing.assert_array_equal(run(b)["y"], ref)
 
 
+def test_gather_one_index_per_row():
+    # data [b=3, n=5, f=2], indices [b=3] (I empty) -> [b, f] with out[b] = data[b, idx[b]]
+    idx = np.array([4, 0, 2], np.int32)
+    b = build([{"name": "y", "op": "gather", "input": "x", "indices": "idx", "dim": "n"}],
+              {"x": ["b:3", "n:5", "f:2"], "idx": (["b:3"], "i32")}, "y", values={"idx": idx})
+    x = b.inputs["x"]
+    np.testing.assert_array_equal(run(b)["y"], np.stack([x[i, idx[i]] for i in range(3)]))
+
+
 def test_gather_last_dim_two_prefix_dims():
     # data [b=2, t=3, n=6], indices [b=2, t=3, k=2] -> [b, t, k]
     rng = np.random.default_rng(4)
@@ -621,12 +728,13 @@ def test_sinusoidal(order, size, max_period, shift):
             ref[idx + (i,)] = first
             ref[idx + (half + i,)] = second
     out = run(b)["y"]
-    # The args reach ~1e3 rad for t=999; f32 rounding of t*freq (~6e-5 absolute there) bounds the
-    # achievable agreement, so compare rows with small t at 1e-6 and the large-t row at 1e-4.
+    # The args reach ~1e3 rad for t=999 and 50: the f32 rounding of t*freq there (half an ulp of 999 is
+    # ~3e-5 rad) bounds what any f32 implementation can reach (observed 9e-6), so entries with small t are
+    # compared at 1e-6 and the large-t ones at 5e-5.
     assert out.shape == (2, 3, size)
     small = np.abs(t) < 10
     assert_close(np.asarray(out)[small], ref[small])
-    assert_close(np.asarray(out)[~small], ref[~small], 1e-4)
+    assert_close(np.asarray(out)[~small], ref[~small], 5e-5)
 
 
 def test_sinusoidal_default_is_cos_sin_10000():
@@ -698,7 +806,7 @@ def test_random_normal():
 def test_random_int():
     b = build([{"name": "y", "op": "random_int", "dims": ["batch:B", "f:1000"], "low": -3, "high": 4},
                {"name": "u", "op": "shift", "input": "x", "by": 0.0}],
-              {"x": ["batch:B"]}, {"y": "y"}, sizes={"B": 3})
+              {"x": ["batch:B"]}, {"y": "y", "u": "u"}, sizes={"B": 3})
     out = np.asarray(b.model.apply(b.params, b.inputs, rng=jax.random.key(5))["y"])
     assert out.dtype == np.int32 and out.shape == (3, 1000)
     assert out.min() == -3 and out.max() == 3

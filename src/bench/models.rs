@@ -1,0 +1,118 @@
+//! `afro bench models`: throughput of the AFRO pretraining step and the DP3 policy train step.
+//! Defaults are the paper's sizes (192 windows x 16 pairs, 512 points; policy batch 128).
+
+use crate::cmd::{parse_compute, with_python};
+use afro_dsl::{Graph, OptimizerSpec};
+use afro_lowering::emit::example_inputs;
+use afro_lowering::{LowerOptions, Model, TrainStep};
+use afro_models::afro::{afro_objective, AfroConfig};
+use afro_models::policy::{policy_objective, PolicyConfig};
+use pyo3::prelude::*;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Windows per AFRO batch.
+    #[arg(long, default_value_t = 192)]
+    pub windows: usize,
+    /// Frame pairs per window.
+    #[arg(long, default_value_t = 16)]
+    pub pairs: usize,
+    #[arg(long, default_value_t = 512)]
+    pub points: usize,
+    #[arg(long, default_value_t = 128)]
+    pub policy_batch: usize,
+    /// Timed steps per case (after one compile step and one warm-up step).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    #[arg(long, value_parser = parse_compute, default_value = "f32")]
+    pub compute: LowerOptions,
+}
+
+struct Row {
+    case: &'static str,
+    batch: String,
+    samples: usize,
+    compile_s: f64,
+    step_s: f64,
+}
+
+fn time_case(
+    py: Python<'_>,
+    graph: Graph,
+    batch: usize,
+    iters: usize,
+    opts: LowerOptions,
+) -> anyhow::Result<(f64, f64)> {
+    let opt = OptimizerSpec::afro_default(10_000, 5);
+    let step = TrainStep::new(py, graph.clone(), "loss", &opt, opts)?;
+    let model = Model::lower(py, graph, Some(&["loss"]), opts)?;
+    let mut params = model.init(py, 0)?.into_any();
+    let mut state = step.init_state(py, &params)?;
+    let inputs = example_inputs(py, &model, &BTreeMap::from([("B".to_string(), batch)]), 1)?;
+    let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+    let mut run = |n: usize| -> anyhow::Result<f64> {
+        let t0 = Instant::now();
+        let mut loss = 0.0;
+        for _ in 0..n {
+            let (p, s, m) = step.step(py, params.clone(), state.clone(), inputs.as_any(), &rng)?;
+            (params, state) = (p, s);
+            loss = m.get_item("loss")?.expect("loss").extract::<f64>()?; // waits for the step
+        }
+        anyhow::ensure!(loss.is_finite(), "loss is {loss}");
+        Ok(t0.elapsed().as_secs_f64())
+    };
+    let compile = run(1)?;
+    run(1)?;
+    Ok((compile, run(iters)? / iters as f64))
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.windows * a.pairs > 1 && a.policy_batch > 1 && a.iters > 0,
+        "batch sizes must exceed 1 and --iters be positive"
+    );
+    let afro = afro_objective(&AfroConfig { points: a.points, ..AfroConfig::default() })?;
+    let policy = policy_objective(&PolicyConfig { points: a.points, ..PolicyConfig::default() })?;
+    with_python(|py| {
+        let jax = py.import("jax")?;
+        let kind: String = jax.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()?;
+        let backend: String = jax.call_method0("default_backend")?.extract()?;
+        println!("afro bench models on {backend} ({kind}), compute {:?}", a.compute.compute);
+        let pairs = a.windows * a.pairs;
+        let mut rows = vec![];
+        let (c, s) = time_case(py, afro, pairs, a.iters, a.compute)?;
+        rows.push(Row {
+            case: "afro_pretrain_step",
+            batch: format!("{} windows x {} pairs", a.windows, a.pairs),
+            samples: pairs,
+            compile_s: c,
+            step_s: s,
+        });
+        let (c, s) = time_case(py, policy, a.policy_batch, a.iters, a.compute)?;
+        rows.push(Row {
+            case: "policy_train_step",
+            batch: a.policy_batch.to_string(),
+            samples: a.policy_batch,
+            compile_s: c,
+            step_s: s,
+        });
+        println!("\n| case | batch | points | first step (compile) s | step ms | steps/s | samples/s |");
+        println!("|---|---|---|---|---|---|---|");
+        for r in rows {
+            println!(
+                "| {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.0} |",
+                r.case,
+                r.batch,
+                a.points,
+                r.compile_s,
+                r.step_s * 1e3,
+                1.0 / r.step_s,
+                r.samples as f64 / r.step_s
+            );
+        }
+        println!("\nsamples: frame pairs for AFRO (each encodes 2 frames with the online and the teacher encoder), episodes' windows for the policy");
+        Ok(())
+    })
+}
