@@ -57,7 +57,7 @@ impl Default for PolicyConfig {
 /// Inputs `point_cloud [batch, obs_steps, points, xyz]`, `agent_pos [batch, obs_steps, state]`,
 /// `action [batch, horizon, act]`; outputs `loss`.
 pub fn policy_objective(cfg: &PolicyConfig) -> Result<Graph> {
-    if cfg.horizon % (1 << (cfg.unet.down_dims.len().saturating_sub(1))) != 0 {
+    if !cfg.horizon.is_multiple_of(1 << (cfg.unet.down_dims.len().saturating_sub(1))) {
         return Err(SpecError::Spec(format!(
             "policy: horizon {} must be divisible by 2^(levels-1) for the U-Net's down/up sampling",
             cfg.horizon
