@@ -19,7 +19,7 @@ pub use builder::{ModelBuilder, Tensor};
 pub use error::{Result, SpecError};
 pub use graph::{BinaryOp, Graph, Init, Node, Op, ParamSpec, ReduceKind, SinCosOrder, UnaryOp, ValueId};
 pub use layers::{Activation, LinearInit};
-pub use optim::{OptimizerSpec, Schedule};
+pub use optim::{OptimizerSpec, ParamGroup, Schedule};
 pub use summary::summary;
 pub use toml_spec::{load_model_file, parse_model, ModelSpec};
 pub use types::{DType, Dim, Size, TensorType};

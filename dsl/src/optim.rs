@@ -37,6 +37,24 @@ pub struct OptimizerSpec {
     /// Clip the global gradient norm to this value before the update.
     #[serde(default)]
     pub clip_grad_norm: Option<f64>,
+    /// Parameters whose names start with a group's prefix train at that group's peak learning rate
+    /// (same schedule shape), e.g. a fine-tuned encoder at its own rate; the first matching group wins.
+    #[serde(default)]
+    pub groups: Vec<ParamGroup>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamGroup {
+    pub prefix: String,
+    pub lr: f64,
+}
+
+impl OptimizerSpec {
+    /// The group index of a parameter (None: the default group).
+    pub fn group_of(&self, name: &str) -> Option<usize> {
+        self.groups.iter().position(|g| name.starts_with(&g.prefix))
+    }
 }
 
 fn adamw() -> String {
@@ -70,6 +88,7 @@ impl OptimizerSpec {
             weight_decay: wd(),
             schedule: Schedule::WarmupCosine { warmup_steps, decay_steps: total_steps, end_value: 0.0 },
             clip_grad_norm: None,
+            groups: vec![],
         }
     }
 
@@ -88,6 +107,11 @@ impl OptimizerSpec {
         }
         if self.eps <= 0.0 || self.weight_decay < 0.0 {
             return bad("eps must be positive and weight_decay non-negative".into());
+        }
+        for g in &self.groups {
+            if g.prefix.is_empty() || !(g.lr > 0.0 && g.lr.is_finite()) {
+                return bad(format!("group `{}` needs a non-empty prefix and a positive lr, got {}", g.prefix, g.lr));
+            }
         }
         if let Some(c) = self.clip_grad_norm {
             if c <= 0.0 {

@@ -3,7 +3,7 @@
 
 use crate::error::{LoweringError, PyResultExt, Result};
 use crate::lower::{init_param, Call, Jax, LowerOptions, Plan};
-use crate::optim::build_optimizer;
+use crate::optim::build_optimizer_for;
 use afro_dsl::{DType, Graph, OptimizerSpec};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
@@ -368,10 +368,13 @@ impl TrainStep {
     ) -> Result<TrainStep> {
         optimizer.validate()?;
         let frozen_names: Vec<String> = graph.params.iter().filter(|p| !p.trainable).map(|p| p.name.clone()).collect();
+        let graph_params: Vec<String> = graph.params.iter().map(|p| p.name.clone()).collect();
         let loss_fn = loss_fn(py, graph, loss, opts)?;
         let build = || -> PyResult<TrainStep> {
             let jax = py.import("jax")?;
-            let tx = build_optimizer(py, optimizer)?;
+            let trainable: Vec<&str> =
+                graph_params.iter().filter(|n| !frozen_names.contains(n)).map(String::as_str).collect();
+            let tx = build_optimizer_for(py, optimizer, &trainable)?;
             let kw = PyDict::new(py);
             kw.set_item("has_aux", true)?;
             let vg = jax.getattr("value_and_grad")?.call((loss_fn.clone_ref(py),), Some(&kw))?;

@@ -273,3 +273,42 @@ fn frozen_parameters_get_no_update_and_shared_parameters_one_gradient() {
         Ok(())
     })
 }
+
+#[test]
+fn parameter_groups_train_at_their_own_learning_rate() {
+    with_py(|py| {
+        let mut b = ModelBuilder::new("groups");
+        let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("f", 4)]).unwrap();
+        let h = b.linear("enc", &x, Dim::new("h", 8), afro_dsl::LinearInit::Torch, true).unwrap();
+        let y = b.linear("head", &h, Dim::new("o", 2), afro_dsl::LinearInit::Torch, true).unwrap();
+        let sq = b.square(&y).unwrap();
+        let loss = b.mean_all(&sq).unwrap();
+        b.output("loss", &loss).unwrap();
+        let g = b.finish().unwrap();
+        let opt = OptimizerSpec {
+            lr: 1e-2,
+            weight_decay: 0.0,
+            schedule: Schedule::Constant,
+            groups: vec![afro_dsl::ParamGroup { prefix: "enc.".into(), lr: 1e-8 }],
+            ..OptimizerSpec::afro_default(100, 5)
+        };
+        let step = TrainStep::new(py, g.clone(), "loss", &opt, LowerOptions::default()).unwrap();
+        let model = Model::lower(py, g, None, LowerOptions::default()).unwrap();
+        let params = model.init(py, 0)?;
+        let flat = |p: &Bound<'_, PyAny>, n: &str| -> PyResult<Vec<f64>> {
+            p.get_item(n)?.call_method0("ravel")?.call_method0("tolist")?.extract()
+        };
+        let (enc0, head0) = (flat(params.as_any(), "enc.weight")?, flat(params.as_any(), "head.weight")?);
+        let batch = example_inputs(py, &model, &dims(16), 1)?;
+        let state = step.init_state(py, params.as_any())?;
+        let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+        let (p, _, _) = step.step(py, params.copy()?.into_any(), state, batch.as_any(), &rng)?;
+        // Adam's first step moves each entry by about lr.
+        let moved = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).collect::<Vec<f64>>();
+        let enc = moved(&enc0, &flat(&p, "enc.weight")?);
+        let head = moved(&head0, &flat(&p, "head.weight")?);
+        assert!(enc.iter().all(|d| *d < 1e-7), "encoder group moved {enc:?}");
+        assert!(head.iter().all(|d| *d > 1e-3), "head moved {head:?}");
+        Ok(())
+    })
+}
