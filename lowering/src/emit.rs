@@ -5,7 +5,7 @@ use crate::error::{LoweringError, PyResultExt, Result};
 use crate::functions::Model;
 use afro_dsl::{Graph, Size, TensorType};
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyTuple};
+use pyo3::types::{PyDict, PyTuple};
 use std::collections::BTreeMap;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -125,8 +125,7 @@ pub fn emit(py: Python<'_>, model: &Model, what: Emit, dims: &BTreeMap<String, u
                 kw.set_item("static_argnums", (3,))?;
                 let jitted = jax.getattr("jit")?.call((f,), Some(&kw))?;
                 let exp = export.getattr("export")?.call1((jitted,))?.call1((params, inputs, rng, false))?;
-                let data: Vec<u8> =
-                    PyBytes::new(py, &exp.call_method0("serialize")?.extract::<Vec<u8>>()?).as_bytes().to_vec();
+                let data: Vec<u8> = exp.call_method0("serialize")?.extract()?;
                 let description = format!(
                     "jax.export artifact: platforms {}, {} inputs, {} outputs (load with jax.export.deserialize)",
                     exp.getattr("platforms")?.str()?,
