@@ -69,16 +69,12 @@ impl LoweredGraph {
         };
         let out = call.evaluate()?;
         if self.opts.compute != DType::F32 {
-            // Results leave in f32 whatever the compute dtype.
+            // Results leave in f32 whatever the compute dtype (the graph says which outputs are floats).
             let f32 = self.jx.jnp.bind(py).getattr("float32")?;
-            for (k, v) in out.iter() {
-                let is_float = self
-                    .jx
-                    .jnp
-                    .bind(py)
-                    .call_method1("issubdtype", (v.getattr("dtype")?, self.jx.jnp.bind(py).getattr("floating")?))?;
-                if is_float.extract::<bool>()? {
-                    out.set_item(k, v.call_method1("astype", (&f32,))?)?;
+            for (name, id) in &self.plan.outputs {
+                if self.graph.node(*id).ty.dtype.is_float() {
+                    let v = out.get_item(name)?.expect("planned output");
+                    out.set_item(name, v.call_method1("astype", (&f32,))?)?;
                 }
             }
         }

@@ -97,7 +97,6 @@ impl Nets<'_> {
                 let last = dims.len() - 1;
                 dims[last] = Dim::new("z2", d);
                 let to2 = b.reshape(to, dims.clone())?;
-                dims[last] = Dim::new("z2", d);
                 let from2 = b.reshape(from, dims)?;
                 b.concat(&[&from2, &to2], "z2")?
             }

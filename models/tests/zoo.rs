@@ -383,6 +383,11 @@ fn the_shipped_afro_config_is_the_default_and_bad_keys_are_named() {
     assert_eq!(ablation.idm.hidden, vec![256, 128], "unset fields keep their defaults");
     let g = afro_objective(&AfroConfig { inverse_consistency: false, ..small_afro() }).unwrap();
     assert!(g.output("loss_bwd").is_none() && g.output("loss_fwd").is_some());
+    // The concat ablation feeds [z_t, z_{t+k}] (twice the encoder width) to the IDM.
+    let concat =
+        afro_objective(&AfroConfig { idm_input: afro_models::afro::IdmInput::Concat, ..small_afro() }).unwrap();
+    let w = concat.param("idm.0.weight").unwrap();
+    assert_eq!(w.ty.dims[0].size.known(), Some(2 * small_afro().encoder.out));
     let e = afro_models::zoo::build("afro", Some("[fdm]\nheads = 3")).unwrap_err().to_string();
     assert!(e.contains("3 heads do not divide 256 features"), "{e}");
     let e = afro_models::zoo::build("afro", Some("idm_input = \"sum\"")).unwrap_err().to_string();
