@@ -99,13 +99,16 @@ impl PyModel {
         loss_fn(py, self.spec.graph.clone(), loss, self.model.lowered.opts).map_err(to_py)
     }
 
-    /// `(step, tx)`: the jitted, buffer-donating `step(params, opt_state, batch, rng)` and its optax optimiser.
+    /// `(step, opt)`: the jitted, buffer-donating `step(params, opt_state, batch, rng)` and its optimiser, whose
+    /// `opt.init(params)` builds the state for the trainable parameters only (`opt.tx` is the optax object).
     /// `optimizer` is TOML text of an [optimizer] table (default: the model file's).
     #[pyo3(signature = (loss="loss", optimizer=None))]
     fn train_step<'py>(&self, py: Python<'py>, loss: &str, optimizer: Option<&str>) -> PyResult<Bound<'py, PyTuple>> {
         let opt = parse_optimizer(optimizer, self.spec.optimizer.clone())?;
         let step = TrainStep::new(py, self.spec.graph.clone(), loss, &opt, self.model.lowered.opts).map_err(to_py)?;
-        PyTuple::new(py, [step.step_jit.into_any(), step.tx.into_any()])
+        let step_jit = step.step_jit.clone_ref(py).into_any();
+        let opt = Py::new(py, PyOptimizer { step })?.into_any();
+        PyTuple::new(py, [step_jit, opt])
     }
 
     /// `[(name, shape, init)]` in definition order.
@@ -153,6 +156,25 @@ impl PyModel {
     }
 }
 
+/// The optimiser of a train step. Frozen parameters have no optimiser state, so `init` must split the
+/// parameters the way the step does; optax's own `tx.init(params)` would not.
+#[pyclass(frozen, module = "afro", name = "Optimizer")]
+pub struct PyOptimizer {
+    step: TrainStep,
+}
+
+#[pymethods]
+impl PyOptimizer {
+    fn init<'py>(&self, py: Python<'py>, params: Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        self.step.init_state(py, &params)
+    }
+
+    #[getter]
+    fn tx(&self, py: Python<'_>) -> Py<PyAny> {
+        self.step.tx.clone_ref(py)
+    }
+}
+
 /// The optax optimiser for an [optimizer] TOML table.
 #[pyfunction]
 fn optimizer<'py>(py: Python<'py>, toml_text: &str) -> PyResult<Bound<'py, PyAny>> {
@@ -167,6 +189,7 @@ fn ema_update(py: Python<'_>) -> PyResult<Py<PyAny>> {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyModel>()?;
+    m.add_class::<PyOptimizer>()?;
     m.add_class::<GraphFn>()?;
     m.add_class::<InitFn>()?;
     m.add_class::<TrainStepFn>()?;

@@ -199,6 +199,21 @@ def test_train_step_applies_adamw():
         np.testing.assert_allclose(new[k], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_train_step_parameter_groups_use_their_own_rate():
+    # The first layer (prefix "net.0.") trains at 1e-4, the rest at 1e-2: one AdamW step moves each entry by
+    # lr * g / (|g| + eps) of its group.
+    b = mlp()
+    m = b.model
+    step, opt = m.train_step("loss", 'lr = 1e-2\nweight_decay = 0.0\ngroups = [{ prefix = "net.0.", lr = 1e-4 }]')
+    grads = jax.jit(jax.grad(lambda p: m.loss_fn("loss")(p, b.inputs)[0]))(b.params)
+    params = {k: np.array(v) for k, v in b.params.items()}
+    new, _, _ = step(dict(params), opt.init(params), b.inputs, jax.random.key(0))
+    for k in params:
+        lr = 1e-4 if k.startswith("net.0.") else 1e-2
+        g = np.asarray(grads[k], np.float64)
+        np.testing.assert_allclose(new[k], params[k] - lr * g / (np.abs(g) + 1e-8), rtol=1e-5, atol=1e-7)
+
+
 @functools.lru_cache(maxsize=None)
 def _mlp_file():
     """configs/models/mlp.toml, lowered and initialised once (init compiles a threefry draw per parameter)."""
