@@ -306,6 +306,10 @@ impl ModelBuilder {
         self.apply(Op::TopK { dim: dim.to_string(), k, largest, out_dim: out_dim.to_string() }, &[x])
     }
 
+    pub fn farthest_point_sample(&mut self, x: &Tensor, dim: &str, k: usize, out_dim: &str) -> Result<Tensor> {
+        self.apply(Op::FarthestPointSample { dim: dim.to_string(), k, out_dim: out_dim.to_string() }, &[x])
+    }
+
     pub fn sinusoidal(&mut self, t: &Tensor, dim: Dim, order: SinCosOrder, shift: usize) -> Result<Tensor> {
         self.apply(Op::Sinusoidal { dim, max_period: 10_000.0, order, shift }, &[t])
     }

@@ -195,6 +195,12 @@ pub enum Op {
         largest: bool,
         out_dim: String,
     },
+    /// Farthest point sampling from point 0 of `x [..., dim, coord]`: i32 indices `[..., out_dim]` of size k.
+    FarthestPointSample {
+        dim: String,
+        k: usize,
+        out_dim: String,
+    },
     /// Sinusoidal embedding of `t [...]` -> `[..., dim]`, frequencies exp(-ln(max_period) i / (half - shift)).
     Sinusoidal {
         dim: Dim,

@@ -426,6 +426,32 @@ pub fn infer(op: &Op, inputs: &[&TensorType], path: &str) -> Result<TensorType> 
             unique_names(&cx, &dims)?;
             Ok(TensorType::new(DType::I32, dims))
         }
+        Op::FarthestPointSample { dim, k, out_dim } => {
+            cx.arity(&[1])?;
+            let x = x.unwrap();
+            cx.float(x)?;
+            let r = x.rank();
+            if r < 2 {
+                return cx.err(format!("needs points and coordinates [..., {dim}, coord], got {x}"));
+            }
+            let ax = cx.axis(x, dim)?;
+            // The lowering reads the last axis as the coordinates and the one before it as the points.
+            if ax != r - 2 {
+                let (before, last) = (&x.dims[r - 2].name, &x.dims[r - 1].name);
+                return cx.err(format!(
+                    "`{dim}` must be the second-to-last dimension (points, then coordinates `{last}`), \
+                     but the second-to-last of {x} is `{before}`"
+                ));
+            }
+            let n = cx.known(&x.dims[ax])?;
+            if *k == 0 || *k > n {
+                return cx.err(format!("k = {k} must be in 1..={n} (size of `{dim}`)"));
+            }
+            let mut dims = x.dims[..ax].to_vec();
+            dims.push(Dim::new(out_dim.clone(), *k));
+            unique_names(&cx, &dims)?;
+            Ok(TensorType::new(DType::I32, dims))
+        }
         Op::Sinusoidal { dim, shift, .. } => {
             cx.arity(&[1])?;
             let x = x.unwrap();

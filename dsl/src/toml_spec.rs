@@ -230,6 +230,12 @@ enum Layer {
         largest: bool,
         out_dim: String,
     },
+    FarthestPointSample {
+        input: String,
+        dim: String,
+        k: usize,
+        out_dim: String,
+    },
     Sinusoidal {
         input: String,
         dim: String,
@@ -532,6 +538,10 @@ fn build_layer(
         Layer::TopK { input, dim, k, largest, out_dim } => {
             let x = get(&input)?;
             in_layer_scope(b, name, &mut |b| b.top_k(&x, &dim, k, largest, &out_dim))
+        }
+        Layer::FarthestPointSample { input, dim, k, out_dim } => {
+            let x = get(&input)?;
+            in_layer_scope(b, name, &mut |b| b.farthest_point_sample(&x, &dim, k, &out_dim))
         }
         Layer::Sinusoidal { input, dim, max_period, order, shift } => {
             let (x, dim) = (get(&input)?, parse_dim(&dim, &what)?);

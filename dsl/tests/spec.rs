@@ -70,6 +70,30 @@ fn op_rules_reject_bad_specs() {
 }
 
 #[test]
+fn farthest_point_sample_rules() {
+    let mut b = ModelBuilder::new("fps");
+    let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("pts", 10), Dim::new("xyz", 3)]).unwrap();
+    let msg = |r: Result<Tensor>| r.unwrap_err().to_string();
+    let y = b.farthest_point_sample(&x, "pts", 4, "sel").unwrap();
+    assert_eq!(y.ty, TensorType::new(DType::I32, vec![Dim::sym("batch", "B"), Dim::new("sel", 4)]));
+    // k = n is allowed (a permutation), one more is not; neither is k = 0.
+    assert!(b.farthest_point_sample(&x, "pts", 10, "sel").is_ok());
+    let e = msg(b.farthest_point_sample(&x, "pts", 11, "sel"));
+    assert!(e.contains("(farthest_point_sample)") && e.contains("k = 11 must be in 1..=10 (size of `pts`)"), "{e}");
+    assert!(msg(b.farthest_point_sample(&x, "pts", 0, "sel")).contains("k = 0 must be in 1..=10"));
+    let e = msg(b.farthest_point_sample(&x, "batch", 2, "sel"));
+    assert!(e.contains("`batch` must be the second-to-last dimension") && e.contains("is `pts`"), "{e}");
+    let e = msg(b.farthest_point_sample(&x, "xyz", 2, "sel"));
+    assert!(e.contains("`xyz` must be the second-to-last dimension"), "{e}");
+    let i = b.input("i", DType::I32, vec![Dim::new("pts", 10), Dim::new("xyz", 3)]).unwrap();
+    let e = msg(b.farthest_point_sample(&i, "pts", 2, "sel"));
+    assert!(e.contains("needs a floating-point tensor") && e.contains("[pts=10, xyz=3] i32"), "{e}");
+    let flat = b.input_f32("flat", vec![Dim::new("pts", 10)]).unwrap();
+    assert!(msg(b.farthest_point_sample(&flat, "pts", 2, "sel")).contains("needs points and coordinates"));
+    assert!(msg(b.farthest_point_sample(&x, "pts", 2, "batch")).contains("dimension name `batch` appears twice"));
+}
+
+#[test]
 fn toml_errors_name_the_cause() {
     let base = |layer: &str| {
         format!(

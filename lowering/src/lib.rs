@@ -4,6 +4,7 @@
 //! - [`lower`]: IR -> jax.numpy/lax at trace time;
 //! - [`functions`]: lowered graphs as callables (jit, grad, vmap), init/apply/train-step/EMA;
 //! - [`optim`]: optimiser specs onto optax;
+//! - [`teacher`]: an EMA teacher inside its student's parameter dict (copy at start, EMA per step);
 //! - [`emit`]: jaxpr, StableHLO and jax.export artifacts;
 //! - [`doctor`]: what the environment has.
 
@@ -15,6 +16,8 @@ pub mod lower;
 pub mod optim;
 pub mod py_api;
 pub mod pyenv;
+pub mod teacher;
+pub mod testing;
 
 pub use error::{LoweringError, Result};
 pub use functions::{ema_update, loss_fn, GraphFn, Model, TrainStep};

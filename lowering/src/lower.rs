@@ -4,7 +4,7 @@
 use afro_dsl::{BinaryOp, DType, Dim, Graph, Init, Op, ReduceKind, SinCosOrder, Size, TensorType, UnaryOp, ValueId};
 use pyo3::exceptions::{PyKeyError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList, PyTuple};
+use pyo3::types::{PyCFunction, PyDict, PyList, PySlice, PyTuple};
 use std::collections::HashMap;
 
 /// Handles to the Python modules the lowering calls, imported once.
@@ -403,6 +403,7 @@ impl<'py> Call<'_, 'py> {
                 let idx = self.jnp("moveaxis")?.call1((idx, -1, ax))?;
                 self.cast(&idx, DType::I32)?
             }
+            Op::FarthestPointSample { k, .. } => self.farthest_point_sample(a[0], in_ty(0), ty, b, *k)?,
             Op::Sinusoidal { dim, max_period, order, shift } => {
                 let half = b.size(dim)? / 2;
                 let f32 = self.jnp("float32")?;
@@ -478,6 +479,56 @@ impl<'py> Call<'_, 'py> {
             UnaryOp::Mish => nn.getattr("mish")?.call1((x,))?,
             UnaryOp::Softplus => nn.getattr("softplus")?.call1((x,))?,
         })
+    }
+
+    /// Farthest point sampling of `k` points along axis -2 of `x [..., n, c]`, starting from point 0; each step
+    /// picks the argmax (lowest index on ties) of the squared distance to the nearest point picked so far.
+    fn farthest_point_sample(
+        &self,
+        x: &Bound<'py, PyAny>,
+        x_ty: &TensorType,
+        out_ty: &TensorType,
+        b: &Bindings,
+        k: usize,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let py = self.py;
+        let shape = b.shape(&x_ty.dims)?;
+        let r = shape.len();
+        let (n, c) = (shape[r - 2], shape[r - 1]);
+        // One explicit batch axis, so the loop body is the same code for any number of leading dims.
+        let lead: usize = shape[..r - 2].iter().product();
+        // Indices carry no gradient, and f32 keeps the picks independent of a bf16 compute dtype.
+        let x = self.lax("stop_gradient")?.call1((x,))?;
+        let pts = self.jnp("reshape")?.call1((x.call_method1("astype", (self.jnp("float32")?,))?, (lead, n, c)))?;
+        let kw = PyDict::new(py);
+        kw.set_item("dtype", self.jnp("int32")?)?;
+        // Slot 0 stays 0: the first pick. The distances start at inf so the first minimum is the distance itself.
+        let idx0 = self.jnp("zeros")?.call(((lead, k),), Some(&kw))?;
+        let kw = PyDict::new(py);
+        kw.set_item("dtype", self.jnp("float32")?)?;
+        let dist0 = self.jnp("full")?.call(((lead, n), f64::INFINITY), Some(&kw))?;
+        // fori_loop calls back into Python with tracers, so the body holds owned handles rather than borrows.
+        let jnp = self.jx.jnp.clone_ref(py);
+        let pts = pts.unbind();
+        let body = PyCFunction::new_closure(py, Some(c"farthest_point_step"), None, move |args, _| {
+            let py = args.py();
+            let (jnp, pts) = (jnp.bind(py), pts.bind(py));
+            let (i, carry) = (args.get_item(0)?, args.get_item(1)?);
+            let (idx, dist) = (carry.get_item(0)?, carry.get_item(1)?);
+            let last = idx.get_item((PySlice::full(py), i.sub(1)?))?;
+            let last = jnp.getattr("reshape")?.call1((last, (lead, 1, 1)))?;
+            let p = jnp.getattr("take_along_axis")?.call1((pts, last, 1))?;
+            let kw = PyDict::new(py);
+            kw.set_item("axis", -1)?;
+            let d = jnp.getattr("sum")?.call((jnp.getattr("square")?.call1((pts.sub(p)?,))?,), Some(&kw))?;
+            let dist = jnp.getattr("minimum")?.call1((dist, d))?;
+            let next = jnp.getattr("argmax")?.call((&dist,), Some(&kw))?;
+            let next = next.call_method1("astype", (jnp.getattr("int32")?,))?;
+            let idx = idx.getattr("at")?.get_item((PySlice::full(py), i))?.call_method1("set", (next,))?;
+            PyResult::Ok(PyTuple::new(py, [idx, dist])?.into_any().unbind())
+        })?;
+        let res = self.lax("fori_loop")?.call1((1, k, body, (idx0, dist0)))?;
+        self.jnp("reshape")?.call1((res.get_item(0)?, PyTuple::new(py, b.shape(&out_ty.dims)?)?))
     }
 
     /// (x - mean) / sqrt(var + eps) over `axes`, in f32 even when compute is lower precision;

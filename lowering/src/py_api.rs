@@ -52,6 +52,20 @@ pub struct PyModel {
     spec: ModelSpec,
 }
 
+impl PyModel {
+    /// A model from a graph built in Rust (the model zoo); it has no optimiser of its own.
+    pub fn from_graph(
+        py: Python<'_>,
+        graph: afro_dsl::Graph,
+        outputs: Option<Vec<String>>,
+        compute: &str,
+    ) -> PyResult<PyModel> {
+        let names: Option<Vec<&str>> = outputs.as_ref().map(|o| o.iter().map(String::as_str).collect());
+        let model = Model::lower(py, graph.clone(), names.as_deref(), self::compute(compute)?).map_err(to_py)?;
+        Ok(PyModel { model, spec: ModelSpec { graph, optimizer: None, description: None } })
+    }
+}
+
 #[pymethods]
 impl PyModel {
     #[new]
@@ -187,6 +201,18 @@ fn ema_update(py: Python<'_>) -> PyResult<Py<PyAny>> {
     ema_jit(py)
 }
 
+/// `params` with every `teacher.*` entry replaced by a copy of its `student.*` entry.
+#[pyfunction]
+fn copy_into_teacher<'py>(params: Bound<'py, PyDict>, student: &str, teacher: &str) -> PyResult<Bound<'py, PyDict>> {
+    crate::teacher::copy_into_teacher(&params, student, teacher)
+}
+
+/// The jitted `update(params, momentum)`: teacher <- m teacher + (1 - m) student (donates `params`).
+#[pyfunction]
+fn teacher_ema(py: Python<'_>, student: &str, teacher: &str) -> PyResult<Py<PyAny>> {
+    crate::teacher::teacher_ema(py, student, teacher)
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyModel>()?;
     m.add_class::<PyOptimizer>()?;
@@ -196,5 +222,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<EmaFn>()?;
     m.add_function(wrap_pyfunction!(optimizer, m)?)?;
     m.add_function(wrap_pyfunction!(ema_update, m)?)?;
+    m.add_class::<crate::teacher::TeacherEmaFn>()?;
+    m.add_function(wrap_pyfunction!(copy_into_teacher, m)?)?;
+    m.add_function(wrap_pyfunction!(teacher_ema, m)?)?;
     Ok(())
 }

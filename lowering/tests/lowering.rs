@@ -3,20 +3,12 @@
 
 use afro_dsl::{load_model_file, samples, Dim, Graph, ModelBuilder, OptimizerSpec, Schedule};
 use afro_lowering::emit::{emit, example_inputs, Emit, Emitted};
-use afro_lowering::pyenv::start_python;
+use afro_lowering::testing::with_py;
 use afro_lowering::{ema_update, LowerOptions, Model, TrainStep};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-
-fn with_py<T>(f: impl FnOnce(Python<'_>) -> PyResult<T>) -> T {
-    start_python().expect("the project's Python environment");
-    Python::attach(|py| match f(py) {
-        Ok(v) => v,
-        Err(e) => panic!("{}", afro_lowering::error::describe(py, &e)),
-    })
-}
 
 fn repo_file(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)

@@ -7,9 +7,10 @@
 //! L = L_fwd + L_bwd, with tau, tau' ~ U{0..steps-1} drawn separately. Ablations are switches.
 
 use crate::diffusion::{add_noise, squared_cosine_alphas_cumprod};
-use crate::dit::{fdm, FdmConfig};
+use crate::dit::{fdm, FdmConfig, FdmKind};
+use crate::encoder::{encode, EncoderConfig};
 use crate::idm::{idm, IdmConfig};
-use crate::pointnet::{dp3_pointnet, PointNetConfig};
+use crate::transformer::{transformer_fdm, TransformerConfig};
 use crate::vicreg::{vicreg, VicregConfig};
 use afro_dsl::{DType, Dim, Graph, ModelBuilder, Result, SpecError, Tensor};
 use serde::{Deserialize, Serialize};
@@ -32,11 +33,51 @@ pub enum PredictionLoss {
     Mse,
 }
 
+/// How the EMA teacher starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TeacherInit {
+    /// A copy of the online encoder (the usual choice; the pipeline applies it after init).
+    Copy,
+    /// Its own random initialisation (the reference code).
+    Independent,
+}
+
+/// The teacher's EMA momentum per epoch: m(e) = base + (end - base) min(e, epochs) / epochs, applied after
+/// every optimisation step (reference: 0.996 -> 1.0 over 300 epochs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EmaSchedule {
+    pub base: f64,
+    pub end: f64,
+    pub epochs: usize,
+}
+
+impl Default for EmaSchedule {
+    fn default() -> Self {
+        EmaSchedule { base: 0.996, end: 1.0, epochs: 300 }
+    }
+}
+
+impl EmaSchedule {
+    pub fn momentum(&self, epoch: usize) -> f64 {
+        if self.epochs == 0 {
+            return self.end;
+        }
+        self.base + (self.end - self.base) * epoch.min(self.epochs) as f64 / self.epochs as f64
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AfroConfig {
     pub points: usize,
-    pub encoder: PointNetConfig,
+    /// Frame interval k between the two frames of a pair (paper 4, reference code 2; windowing is the data
+    /// pipeline's, the objective sees pairs).
+    pub interval: usize,
+    pub encoder: EncoderConfig,
+    pub teacher_init: TeacherInit,
+    pub ema: EmaSchedule,
     pub idm: IdmConfig,
     pub fdm: FdmConfig,
     pub vicreg: VicregConfig,
@@ -50,7 +91,10 @@ impl Default for AfroConfig {
     fn default() -> Self {
         AfroConfig {
             points: 512,
-            encoder: PointNetConfig::default(),
+            interval: 4,
+            encoder: EncoderConfig::default(),
+            teacher_init: TeacherInit::Copy,
+            ema: EmaSchedule::default(),
             idm: IdmConfig::default(),
             fdm: FdmConfig::default(),
             vicreg: VicregConfig::default(),
@@ -116,12 +160,22 @@ impl Nets<'_> {
     ) -> Result<(Tensor, Tensor)> {
         let first = self.uses == 0;
         self.uses += 1;
-        let batch = target.ty.dims[0].clone();
-        let tau = b.scoped(name, |b| b.random_int(vec![batch.clone()], 0, self.cfg.diffusion_steps as i64))?;
-        let noise = b.scoped(name, |b| b.random_normal(target.ty.dims.clone(), DType::F32))?;
-        let noisy = b.scoped(name, |b| add_noise(b, target, &noise, &tau, &self.abar))?;
         let fcfg = self.cfg.fdm.clone();
-        let pred = self.shared(b, first, |b| fdm(b, "fdm", &noisy, &tau, cond, alpha, &fcfg))?;
+        let pred = match fcfg.kind {
+            FdmKind::Dit => {
+                let batch = target.ty.dims[0].clone();
+                let steps = self.cfg.diffusion_steps as i64;
+                let tau = b.scoped(name, |b| b.random_int(vec![batch.clone()], 0, steps))?;
+                let noise = b.scoped(name, |b| b.random_normal(target.ty.dims.clone(), DType::F32))?;
+                let noisy = b.scoped(name, |b| add_noise(b, target, &noise, &tau, &self.abar))?;
+                self.shared(b, first, |b| fdm(b, "fdm", &noisy, &tau, cond, alpha, &fcfg))?
+            }
+            FdmKind::Transformer => {
+                let tcfg =
+                    TransformerConfig { hidden: fcfg.hidden, depth: fcfg.depth, heads: fcfg.heads, mlp_ratio: 4 };
+                self.shared(b, first, |b| transformer_fdm(b, "fdm", cond, alpha, &tcfg))?
+            }
+        };
         let loss = match self.cfg.loss {
             PredictionLoss::Vicreg => vicreg(b, name, &pred, target, &self.cfg.vicreg)?.loss,
             PredictionLoss::Mse => b.scoped(name, |b| b.mse(&pred, target))?,
@@ -130,11 +184,19 @@ impl Nets<'_> {
     }
 }
 
+/// Mean over feature dimensions of the std over `samples` (no gradient): a collapse monitor.
+pub fn feature_std(b: &mut ModelBuilder, z: &Tensor, samples: &[&str]) -> Result<Tensor> {
+    let var = b.reduce(afro_dsl::ReduceKind::Var { ddof: 0 }, z, samples)?;
+    let std = b.unary(afro_dsl::UnaryOp::Sqrt, &var)?;
+    let std = b.mean_all(&std)?;
+    b.stop_gradient(&std)
+}
+
 /// The AFRO loss over frame pairs `obs_t, obs_tk [batch, points, xyz]`. Outputs `loss`, `loss_fwd`,
 /// (`loss_bwd`), and `feature_std` (mean per-dimension std of the online features, a collapse monitor).
 pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
-    if cfg.diffusion_steps == 0 {
-        return Err(SpecError::Spec("afro: diffusion_steps must be at least 1".into()));
+    if cfg.diffusion_steps == 0 || cfg.interval == 0 {
+        return Err(SpecError::Spec("afro: diffusion_steps and interval must be at least 1".into()));
     }
     let mut b = ModelBuilder::new("afro");
     b.example_dim("B", 32);
@@ -142,10 +204,10 @@ pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
     let obs_t = b.input_f32("obs_t", dims.clone())?;
     let obs_tk = b.input_f32("obs_tk", dims)?;
 
-    let z_t = dp3_pointnet(&mut b, ENCODER, &obs_t, &cfg.encoder)?;
-    let z_tk = b.reuse(|b| dp3_pointnet(b, ENCODER, &obs_tk, &cfg.encoder))?;
-    let zbar_t = b.frozen(|b| dp3_pointnet(b, TARGET_ENCODER, &obs_t, &cfg.encoder))?;
-    let zbar_tk = b.frozen(|b| b.reuse(|b| dp3_pointnet(b, TARGET_ENCODER, &obs_tk, &cfg.encoder)))?;
+    let z_t = encode(&mut b, ENCODER, &obs_t, &cfg.encoder)?;
+    let z_tk = b.reuse(|b| encode(b, ENCODER, &obs_tk, &cfg.encoder))?;
+    let zbar_t = b.frozen(|b| encode(b, TARGET_ENCODER, &obs_t, &cfg.encoder))?;
+    let zbar_tk = b.frozen(|b| b.reuse(|b| encode(b, TARGET_ENCODER, &obs_tk, &cfg.encoder)))?;
     let (zbar_t, zbar_tk) = (b.stop_gradient(&zbar_t)?, b.stop_gradient(&zbar_tk)?);
 
     let mut nets = Nets { cfg, abar: squared_cosine_alphas_cumprod(cfg.diffusion_steps), uses: 0 };
@@ -160,10 +222,7 @@ pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
     } else {
         l_fwd
     };
-    let std = b.reduce(afro_dsl::ReduceKind::Var { ddof: 0 }, &z_t, &["batch"])?;
-    let std = b.unary(afro_dsl::UnaryOp::Sqrt, &std)?;
-    let std = b.mean_all(&std)?;
-    let std = b.stop_gradient(&std)?;
+    let std = feature_std(&mut b, &z_t, &["batch"])?;
     b.output("loss", &loss)?;
     b.output("feature_std", &std)?;
     b.finish()

@@ -59,21 +59,33 @@ pub enum Prediction {
     Epsilon,
 }
 
-/// DDIM sampling (Song et al. 2021, eta = 0) with diffusers' defaults as DP3 configures them.
+/// Which reverse process turns noise into a sample.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SamplerKind {
+    /// DDIM (Song et al. 2021) with eta = 0: deterministic given the starting noise (DP3's choice).
+    Ddim,
+    /// DDPM ancestral sampling (Ho et al. 2020) with the "fixed small" posterior variance.
+    Ddpm,
+}
+
+/// A diffusion sampler with diffusers' defaults as DP3 configures them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct DdimConfig {
+pub struct SamplerConfig {
+    pub kind: SamplerKind,
     pub train_steps: usize,
     pub inference_steps: usize,
     pub clip_sample: bool,
     pub prediction: Prediction,
-    /// The last step goes to alpha-bar = 1 (diffusers' `set_alpha_to_one`).
+    /// DDIM: the last step goes to alpha-bar = 1 (diffusers' `set_alpha_to_one`); DDPM always does.
     pub set_alpha_to_one: bool,
 }
 
-impl Default for DdimConfig {
+impl Default for SamplerConfig {
     fn default() -> Self {
-        DdimConfig {
+        SamplerConfig {
+            kind: SamplerKind::Ddim,
             train_steps: 100,
             inference_steps: 10,
             clip_sample: true,
@@ -83,34 +95,44 @@ impl Default for DdimConfig {
     }
 }
 
-impl DdimConfig {
+impl SamplerConfig {
+    pub fn ddpm() -> Self {
+        SamplerConfig { kind: SamplerKind::Ddpm, ..Self::default() }
+    }
+
     /// "leading" spacing: t = (inference_steps - 1 - i) * (train_steps / inference_steps).
     pub fn timesteps(&self) -> Vec<usize> {
         let ratio = self.train_steps / self.inference_steps.max(1);
         (0..self.inference_steps).rev().map(|i| i * ratio).collect()
+    }
+
+    fn check(&self, abar: &[f64]) -> Result<()> {
+        if self.inference_steps == 0 || self.inference_steps > self.train_steps || abar.len() != self.train_steps {
+            return Err(SpecError::Spec(format!(
+                "sampler: need 1 <= inference_steps ({}) <= train_steps ({}) = schedule length ({})",
+                self.inference_steps,
+                self.train_steps,
+                abar.len()
+            )));
+        }
+        Ok(())
     }
 }
 
 /// The denoiser called at every step: `(builder, x_t, t [batch] i32, first call) -> prediction`.
 pub type Denoiser<'a> = dyn FnMut(&mut ModelBuilder, &Tensor, &Tensor, bool) -> Result<Tensor> + 'a;
 
-/// Unrolls DDIM from `x_t` (pure noise at the first timestep) through `cfg.inference_steps` denoiser calls.
-/// The timesteps are constants, so the whole sampler is one graph that jit compiles once.
-pub fn ddim_sample(
+/// Runs the reverse process from `x_t` (pure noise at the first timestep) through `cfg.inference_steps`
+/// denoiser calls. The timesteps are constants, so the whole sampler is one graph that jit compiles once;
+/// DDPM draws its per-step noise from the call's rng.
+pub fn sample(
     b: &mut ModelBuilder,
     x_t: &Tensor,
     abar: &[f64],
-    cfg: &DdimConfig,
+    cfg: &SamplerConfig,
     denoise: &mut Denoiser<'_>,
 ) -> Result<Tensor> {
-    if cfg.inference_steps == 0 || cfg.inference_steps > cfg.train_steps || abar.len() != cfg.train_steps {
-        return Err(SpecError::Spec(format!(
-            "ddim: need 1 <= inference_steps ({}) <= train_steps ({}) = schedule length ({})",
-            cfg.inference_steps,
-            cfg.train_steps,
-            abar.len()
-        )));
-    }
+    cfg.check(abar)?;
     let ratio = cfg.train_steps / cfg.inference_steps;
     let batch = x_t.ty.dims[0].clone();
     let mut x = x_t.clone();
@@ -118,37 +140,63 @@ pub fn ddim_sample(
         let ts = b.scalar(t as f64, DType::I32);
         let ts = b.broadcast_to(&ts, vec![batch.clone()])?;
         let out = denoise(b, &x, &ts, i == 0)?;
-        let (a_t, a_prev) = (
-            abar[t],
-            if t >= ratio {
-                abar[t - ratio]
-            } else if cfg.set_alpha_to_one {
-                1.0
-            } else {
-                abar[0]
-            },
-        );
-        let mut x0 = match cfg.prediction {
-            Prediction::Sample => out.clone(),
-            Prediction::Epsilon => {
-                let s = b.scale(&out, -(1.0 - a_t).sqrt())?;
+        let a_t = abar[t];
+        let a_prev = if t >= ratio {
+            abar[t - ratio]
+        } else if cfg.set_alpha_to_one || cfg.kind == SamplerKind::Ddpm {
+            1.0
+        } else {
+            abar[0]
+        };
+        let x0 = predicted_sample(b, &x, &out, a_t, cfg)?;
+        x = match cfg.kind {
+            SamplerKind::Ddim => {
+                // eps implied by (x_t, x0), then step to t_prev with eta = 0.
+                let s = b.scale(&x0, -a_t.sqrt())?;
                 let num = b.add(&x, &s)?;
-                b.scale(&num, 1.0 / a_t.sqrt())?
+                let eps = b.scale(&num, 1.0 / (1.0 - a_t).sqrt())?;
+                let xa = b.scale(&x0, a_prev.sqrt())?;
+                let ea = b.scale(&eps, (1.0 - a_prev).sqrt())?;
+                b.add(&xa, &ea)?
+            }
+            SamplerKind::Ddpm => {
+                // Posterior q(x_prev | x_t, x0) of the strided chain: alpha_t = abar_t / abar_prev.
+                let alpha = a_t / a_prev;
+                let beta = 1.0 - alpha;
+                let c0 = a_prev.sqrt() * beta / (1.0 - a_t);
+                let ct = alpha.sqrt() * (1.0 - a_prev) / (1.0 - a_t);
+                let m0 = b.scale(&x0, c0)?;
+                let mt = b.scale(&x, ct)?;
+                let mean = b.add(&m0, &mt)?;
+                if t > 0 {
+                    let var = ((1.0 - a_prev) / (1.0 - a_t) * beta).max(1e-20);
+                    let z = b.scoped(&format!("ddpm_noise_{i}"), |b| b.random_normal(x.ty.dims.clone(), x.ty.dtype))?;
+                    let z = b.scale(&z, var.sqrt())?;
+                    b.add(&mean, &z)?
+                } else {
+                    mean
+                }
             }
         };
-        if cfg.clip_sample {
-            let lo = b.scalar(-1.0, x0.ty.dtype);
-            let hi = b.scalar(1.0, x0.ty.dtype);
-            x0 = b.binary(afro_dsl::BinaryOp::Maximum, &x0, &lo)?;
-            x0 = b.binary(afro_dsl::BinaryOp::Minimum, &x0, &hi)?;
-        }
-        // eps implied by (x_t, x0), then step to t_prev with eta = 0.
-        let s = b.scale(&x0, -a_t.sqrt())?;
-        let num = b.add(&x, &s)?;
-        let eps = b.scale(&num, 1.0 / (1.0 - a_t).sqrt())?;
-        let xa = b.scale(&x0, a_prev.sqrt())?;
-        let ea = b.scale(&eps, (1.0 - a_prev).sqrt())?;
-        x = b.add(&xa, &ea)?;
     }
     Ok(x)
+}
+
+/// x0 from the denoiser's output, clipped to [-1, 1] when the config asks (data are normalised to it).
+fn predicted_sample(b: &mut ModelBuilder, x: &Tensor, out: &Tensor, a_t: f64, cfg: &SamplerConfig) -> Result<Tensor> {
+    let mut x0 = match cfg.prediction {
+        Prediction::Sample => out.clone(),
+        Prediction::Epsilon => {
+            let s = b.scale(out, -(1.0 - a_t).sqrt())?;
+            let num = b.add(x, &s)?;
+            b.scale(&num, 1.0 / a_t.sqrt())?
+        }
+    };
+    if cfg.clip_sample {
+        let lo = b.scalar(-1.0, x0.ty.dtype);
+        let hi = b.scalar(1.0, x0.ty.dtype);
+        x0 = b.binary(afro_dsl::BinaryOp::Maximum, &x0, &lo)?;
+        x0 = b.binary(afro_dsl::BinaryOp::Minimum, &x0, &hi)?;
+    }
+    Ok(x0)
 }

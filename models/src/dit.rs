@@ -74,20 +74,32 @@ pub fn timestep_embedder(b: &mut ModelBuilder, name: &str, t: &Tensor, hidden: u
     })
 }
 
+/// The forward model's form (paper ablation: a plain transformer without diffusion).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FdmKind {
+    /// DiT with AdaLN-Zero denoising the noisy teacher target (AFRO).
+    Dit,
+    /// A deterministic pre-LN transformer over [z_cond, alpha] tokens ([`crate::transformer::transformer_fdm`]).
+    Transformer,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FdmConfig {
+    pub kind: FdmKind,
     pub hidden: usize,
     pub depth: usize,
     pub heads: usize,
+    /// DiT: sinusoidal frequencies of the timestep embedding.
     pub freq: usize,
-    /// The output layer starts at zero (DiT's choice), so the first prediction is 0.
+    /// DiT: the output layer starts at zero (DiT's choice), so the first prediction is 0.
     pub zero_init_output: bool,
 }
 
 impl Default for FdmConfig {
     fn default() -> Self {
-        FdmConfig { hidden: 256, depth: 4, heads: 4, freq: 256, zero_init_output: true }
+        FdmConfig { kind: FdmKind::Dit, hidden: 256, depth: 4, heads: 4, freq: 256, zero_init_output: true }
     }
 }
 

@@ -5,9 +5,13 @@
 pub mod afro;
 pub mod diffusion;
 pub mod dit;
+pub mod dynamo;
+pub mod encoder;
 pub mod idm;
+pub mod point_transformer;
 pub mod pointnet;
 pub mod policy;
+pub mod transformer;
 pub mod unet;
 pub mod vicreg;
 pub mod zoo;

@@ -44,17 +44,23 @@ fn var_term(b: &mut ModelBuilder, x: &Tensor, batch: &str, cfg: &VicregConfig) -
     b.mean_all(&r)
 }
 
-fn cov_term(b: &mut ModelBuilder, x: &Tensor, batch: &str) -> Result<Tensor> {
+/// Sum of squared off-diagonal entries of the feature covariance over the sample dimensions `samples`
+/// (covariance over N - 1, N their total size), divided by the feature size D.
+pub fn covariance_penalty(b: &mut ModelBuilder, x: &Tensor, samples: &[&str]) -> Result<Tensor> {
     let feat = x.last_dim();
     let d = feat.size.known().ok_or_else(|| SpecError::op(&b.path(), "vicreg", "feature size must be known"))?;
-    let mean = b.mean(x, &[batch])?;
+    let mean = b.mean(x, samples)?;
     let xc = b.sub(x, &mean)?;
     let mut renamed = xc.ty.dims.clone();
     let last = renamed.len() - 1;
     renamed[last] = Dim::new("feat_b", d);
     let xc2 = b.reshape(&xc, renamed)?;
     let outer = b.einsum(&xc, &xc2, &[&feat.name, "feat_b"])?;
-    let n = b.dim_size(x, batch, x.ty.dtype)?;
+    let mut n = b.scalar(1.0, x.ty.dtype);
+    for s in samples {
+        let size = b.dim_size(x, s, x.ty.dtype)?;
+        n = b.mul(&n, &size)?;
+    }
     let denom = b.shift(&n, -1.0)?; // VICReg's covariance divides by N - 1
     let cov = b.div(&outer, &denom)?;
     let mask: Vec<f64> = (0..d * d).map(|i| if i / d == i % d { 0.0 } else { 1.0 }).collect();
@@ -86,7 +92,7 @@ pub fn vicreg(
         let (vp, vt) = (var_term(b, pred, &batch, cfg)?, var_term(b, target, &batch, cfg)?);
         let vs = b.add(&vp, &vt)?;
         let var = b.scale(&vs, 0.5)?;
-        let (cp, ct) = (cov_term(b, pred, &batch)?, cov_term(b, target, &batch)?);
+        let (cp, ct) = (covariance_penalty(b, pred, &[&batch])?, covariance_penalty(b, target, &[&batch])?);
         let cov = b.add(&cp, &ct)?;
         let wi = b.scale(&inv, cfg.inv_weight)?;
         let wv = b.scale(&var, cfg.var_weight)?;

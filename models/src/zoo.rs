@@ -2,12 +2,24 @@
 //! (every field optional, unknown keys rejected) and returns a graph.
 
 use crate::afro::{afro_objective, AfroConfig};
+use crate::dynamo::dynamo_objective;
+use crate::point_transformer::{point_transformer, PointTransformerConfig};
 use crate::pointnet::{dp3_pointnet, PointNetConfig};
 use crate::unet::{conditional_unet1d, UnetConfig};
 use afro_dsl::{DType, Dim, Graph, ModelBuilder, Result, SpecError};
 use serde::de::DeserializeOwned;
 
-pub const NAMES: &[&str] = &["afro", "dp3_policy", "dp3_pointnet", "unet", "dit_block"];
+pub const NAMES: &[&str] =
+    &["afro", "dynamo3d", "dp3_policy", "dp3_policy_act", "dp3_pointnet", "point_transformer", "unet", "dit_block"];
+
+/// `point_transformer`'s zoo config: the encoder's fields plus the number of input points.
+#[derive(serde::Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct PointTransformerEntry {
+    points: Option<usize>,
+    #[serde(flatten)]
+    net: PointTransformerConfig,
+}
 
 fn config<T: DeserializeOwned + Default>(name: &str, toml_text: Option<&str>) -> Result<T> {
     match toml_text {
@@ -20,7 +32,19 @@ fn config<T: DeserializeOwned + Default>(name: &str, toml_text: Option<&str>) ->
 pub fn build(name: &str, toml_text: Option<&str>) -> Result<Graph> {
     match name {
         "afro" => afro_objective(&config::<AfroConfig>(name, toml_text)?),
+        "dynamo3d" => dynamo_objective(&config(name, toml_text)?),
         "dp3_policy" => crate::policy::policy_objective(&config(name, toml_text)?),
+        "dp3_policy_act" => crate::policy::policy_sampler(&config(name, toml_text)?),
+        "point_transformer" => {
+            let cfg: PointTransformerEntry = config(name, toml_text)?;
+            let mut b = ModelBuilder::new("point_transformer");
+            b.example_dim("B", 8);
+            let n = cfg.points.unwrap_or(1024);
+            let pc = b.input_f32("points", vec![Dim::sym("batch", "B"), Dim::new("points", n), Dim::new("xyz", 3)])?;
+            let z = point_transformer(&mut b, "encoder", &pc, &cfg.net)?;
+            b.output("z", &z)?;
+            b.finish()
+        }
         "dp3_pointnet" => {
             let cfg: PointNetConfig = config(name, toml_text)?;
             let mut b = ModelBuilder::new("dp3_pointnet");

@@ -1,12 +1,16 @@
-//! AFRO on synthetic moving point clouds: the loss falls and the features keep their spread; the EMA
-//! teacher update (the pipeline's job) is done here by hand with the online encoder's parameters.
-//! (The MSE ablation did not collapse in this setting either, so no test claims it does: see the issue note.)
+//! AFRO on synthetic moving point clouds: the loss falls and the features keep their spread; the teacher
+//! starts as a copy of the online encoder and follows it by EMA after every step, as the pipeline does.
+//! The MSE ablation does not collapse here either (measured: 600 steps, loss 2.94 -> 0.0095, feature std
+//! 0.186 -> 0.265; VICReg 0.186 -> 0.323): with the FDM as a predictor and an EMA target this is BYOL's
+//! setting, which is known to avoid collapse, so no test claims the paper's collapse.
 
 use afro_dsl::{OptimizerSpec, Schedule};
 use afro_lowering::pyenv::start_python;
-use afro_lowering::{ema_update, LowerOptions, Model, TrainStep};
+use afro_lowering::teacher::{copy_into_teacher, teacher_ema};
+use afro_lowering::{LowerOptions, Model, TrainStep};
 use afro_models::afro::{afro_objective, AfroConfig, PredictionLoss, ENCODER, TARGET_ENCODER};
 use afro_models::dit::FdmConfig;
+use afro_models::encoder::EncoderConfig;
 use afro_models::idm::IdmConfig;
 use afro_models::pointnet::PointNetConfig;
 use pyo3::prelude::*;
@@ -15,9 +19,12 @@ use pyo3::types::PyDict;
 fn config(loss: PredictionLoss) -> AfroConfig {
     AfroConfig {
         points: 32,
-        encoder: PointNetConfig { widths: vec![16, 32, 64], out: 16, ..PointNetConfig::default() },
+        encoder: EncoderConfig {
+            pointnet: PointNetConfig { widths: vec![16, 32, 64], out: 16, ..PointNetConfig::default() },
+            ..EncoderConfig::default()
+        },
         idm: IdmConfig { hidden: vec![32, 32], d_act: 4 },
-        fdm: FdmConfig { hidden: 32, depth: 1, heads: 2, freq: 32, zero_init_output: false },
+        fdm: FdmConfig { hidden: 32, depth: 1, heads: 2, freq: 32, zero_init_output: false, ..FdmConfig::default() },
         loss,
         ..AfroConfig::default()
     }
@@ -49,17 +56,10 @@ fn train(loss: PredictionLoss, steps: usize) -> (f64, f64, f64, f64) {
         let step = TrainStep::new(py, g.clone(), "loss", &opt, LowerOptions::default()).unwrap();
         let model = Model::lower(py, g.clone(), None, LowerOptions::default()).unwrap();
         let params = model.init(py, 0)?;
-        // The teacher starts as a copy of the online encoder (its own buffers: the step donates them).
-        let jnp = py.import("jax.numpy")?;
-        for p in &g.params {
-            if let Some(rest) = p.name.strip_prefix(&format!("{TARGET_ENCODER}.")) {
-                let online = params.get_item(format!("{ENCODER}.{rest}"))?.unwrap();
-                params.set_item(&p.name, jnp.call_method1("copy", (online,))?)?;
-            }
-        }
+        let params = copy_into_teacher(&params, ENCODER, TARGET_ENCODER)?;
         let mut params = params.into_any();
         let mut state = step.init_state(py, &params)?;
-        let ema = ema_update(py)?;
+        let ema = teacher_ema(py, ENCODER, TARGET_ENCODER)?;
         let rng_mod = py.import("jax.random")?;
         let (mut first, mut last) = ((0.0, 0.0), (0.0, 0.0));
         for i in 0..steps {
@@ -72,18 +72,7 @@ fn train(loss: PredictionLoss, steps: usize) -> (f64, f64, f64, f64) {
                 first = metrics;
             }
             last = metrics;
-            // teacher <- 0.99 teacher + 0.01 online
-            let (teacher, online) = (PyDict::new(py), PyDict::new(py));
-            for pn in &g.params {
-                if let Some(rest) = pn.name.strip_prefix(&format!("{TARGET_ENCODER}.")) {
-                    teacher.set_item(rest, p.get_item(&pn.name)?)?;
-                    online.set_item(rest, p.get_item(format!("{ENCODER}.{rest}"))?)?;
-                }
-            }
-            let updated = ema.bind(py).call1((teacher, online, 0.99))?.cast_into::<PyDict>()?;
-            for (k, v) in updated.iter() {
-                p.set_item(format!("{TARGET_ENCODER}.{}", k.extract::<String>()?), v)?;
-            }
+            let p = ema.bind(py).call1((p, 0.99))?;
             (params, state) = (p, s);
         }
         Ok((first.0, last.0, first.1, last.1))

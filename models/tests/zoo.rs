@@ -2,7 +2,7 @@
 
 use afro_dsl::{DType, Dim, Graph, ModelBuilder};
 use afro_lowering::emit::example_inputs;
-use afro_lowering::pyenv::start_python;
+use afro_lowering::testing::with_py;
 use afro_lowering::{LowerOptions, Model, TrainStep};
 use afro_models::afro::{afro_objective, AfroConfig, TARGET_ENCODER};
 use afro_models::diffusion::{add_noise, squared_cosine_alphas_cumprod};
@@ -13,14 +13,6 @@ use afro_models::vicreg::{vicreg, VicregConfig};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::collections::BTreeMap;
-
-fn with_py<T>(f: impl FnOnce(Python<'_>) -> PyResult<T>) -> T {
-    start_python().expect("the project's Python environment");
-    Python::attach(|py| match f(py) {
-        Ok(v) => v,
-        Err(e) => panic!("{}", afro_lowering::error::describe(py, &e)),
-    })
-}
 
 fn count(g: &Graph, prefix: &str) -> usize {
     g.params.iter().filter(|p| p.name.starts_with(prefix)).map(|p| p.count().unwrap()).sum()
@@ -189,7 +181,7 @@ fn add_noise_follows_the_forward_process() {
 fn small_afro() -> AfroConfig {
     AfroConfig {
         points: 32,
-        fdm: FdmConfig { hidden: 32, depth: 1, heads: 2, freq: 32, zero_init_output: true },
+        fdm: FdmConfig { hidden: 32, depth: 1, heads: 2, freq: 32, ..FdmConfig::default() },
         ..AfroConfig::default()
     }
 }
@@ -231,7 +223,7 @@ fn afro_objective_trains_the_online_networks_only() {
 
 mod policy {
     use super::*;
-    use afro_models::diffusion::{ddim_sample, DdimConfig};
+    use afro_models::diffusion::{sample, SamplerConfig};
     use afro_models::unet::{conditional_unet1d, UnetConfig};
 
     fn unet_graph(act: usize, cond: usize, cfg: &UnetConfig) -> Graph {
@@ -293,14 +285,14 @@ mod policy {
     fn small_unet_runs_and_ddim_matches_a_hand_loop() {
         let cfg = UnetConfig { down_dims: vec![16, 32], kernel: 5, groups: 8, step_embed: 16 };
         let g = unet_graph(3, 8, &cfg);
-        let ddim = DdimConfig::default();
+        let ddim = SamplerConfig::default();
         let abar = squared_cosine_alphas_cumprod(100);
         // DDIM around a simple denoiser (x0 = 0.5 x_t, clipped): the graph against the same recursion in f64.
         let mut b = ModelBuilder::new("ddim");
         let xt = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("z", 2)]).unwrap();
         let mut half =
             |b: &mut ModelBuilder, x: &afro_dsl::Tensor, _t: &afro_dsl::Tensor, _first: bool| b.scale(x, 0.5);
-        let y = ddim_sample(&mut b, &xt, &abar, &ddim, &mut half).unwrap();
+        let y = sample(&mut b, &xt, &abar, &ddim, &mut half).unwrap();
         b.output("y", &y).unwrap();
         let sampler = b.finish().unwrap();
         let start = [[3.0f64, -0.4], [0.7, 1.9]];
@@ -349,7 +341,7 @@ mod policy {
         let noise = b.input_f32("noise", vec![Dim::sym("batch", "B"), Dim::new("z", 3)]).unwrap();
         let x0 = b.input_f32("x0", vec![Dim::sym("batch", "B"), Dim::new("z", 3)]).unwrap();
         let mut perfect = |_: &mut ModelBuilder, _: &afro_dsl::Tensor, _: &afro_dsl::Tensor, _: bool| Ok(x0.clone());
-        let y = ddim_sample(&mut b, &noise, &abar, &DdimConfig::default(), &mut perfect).unwrap();
+        let y = sample(&mut b, &noise, &abar, &SamplerConfig::default(), &mut perfect).unwrap();
         b.output("y", &y).unwrap();
         with_py(|py| {
             let m = Model::lower(py, b.finish().unwrap(), None, LowerOptions::default()).unwrap();
@@ -369,6 +361,70 @@ mod policy {
             Ok(())
         });
     }
+
+    /// Runs a sampler graph `x -> y` on one row `start` repeated `rows` times.
+    fn run_sampler(sampler: Graph, start: &[f32], rows: usize, seed: u64) -> Vec<Vec<f64>> {
+        with_py(|py| {
+            let m = Model::lower(py, sampler, None, LowerOptions::default()).unwrap();
+            let jnp = py.import("jax.numpy")?;
+            let inputs = PyDict::new(py);
+            inputs.set_item("x", jnp.call_method1("asarray", (vec![start.to_vec(); rows],))?)?;
+            let key = py.import("jax.random")?.call_method1("key", (seed,))?;
+            m.apply(py, PyDict::new(py).as_any(), inputs.as_any(), Some(&key), false)?
+                .get_item("y")?
+                .unwrap()
+                .call_method0("tolist")?
+                .extract()
+        })
+    }
+
+    #[test]
+    fn ddpm_with_a_perfect_denoiser_returns_the_sample() {
+        // The last DDPM step (t = 0, alpha-bar_prev = 1) has posterior mean x0 and no noise.
+        let abar = squared_cosine_alphas_cumprod(100);
+        let mut b = ModelBuilder::new("ddpm_perfect");
+        let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("z", 3)]).unwrap();
+        let x0 = b.constant(vec![0.25, -0.75, 0.5], vec![Dim::new("z", 3)], DType::F32).unwrap();
+        let mut perfect = |b: &mut ModelBuilder, x: &afro_dsl::Tensor, _: &afro_dsl::Tensor, _: bool| {
+            b.broadcast_to(&x0, x.ty.dims.clone())
+        };
+        let y = sample(&mut b, &x, &abar, &SamplerConfig::ddpm(), &mut perfect).unwrap();
+        b.output("y", &y).unwrap();
+        for row in run_sampler(b.finish().unwrap(), &[2.0, -1.5, 0.3], 4, 0) {
+            for (g, w) in row.iter().zip([0.25, -0.75, 0.5]) {
+                assert!((g - w).abs() < 1e-6, "{row:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn ddpm_step_has_the_posterior_mean_and_variance() {
+        // Two strided steps (t = 50, then t = 0) around x0 = 0.5 x_t without clipping: the output is
+        // 0.5 x' with x' ~ N(c0 x0 + ct x, var), the DDPM posterior of the strided chain written out here.
+        let abar = squared_cosine_alphas_cumprod(100);
+        let cfg = SamplerConfig { inference_steps: 2, clip_sample: false, ..SamplerConfig::ddpm() };
+        assert_eq!(cfg.timesteps(), vec![50, 0]);
+        let mut b = ModelBuilder::new("ddpm");
+        let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("z", 1)]).unwrap();
+        let mut half = |b: &mut ModelBuilder, x: &afro_dsl::Tensor, _: &afro_dsl::Tensor, _: bool| b.scale(x, 0.5);
+        let y = sample(&mut b, &x, &abar, &cfg, &mut half).unwrap();
+        b.output("y", &y).unwrap();
+        let (start, rows) = (1.2f64, 20_000usize);
+        let (a_t, a_prev) = (abar[50], abar[0]);
+        let beta = 1.0 - a_t / a_prev;
+        let mean_x = a_prev.sqrt() * beta / (1.0 - a_t) * (0.5 * start)
+            + (a_t / a_prev).sqrt() * (1.0 - a_prev) / (1.0 - a_t) * start;
+        let var_x = (1.0 - a_prev) / (1.0 - a_t) * beta;
+        let ys: Vec<f64> = run_sampler(b.finish().unwrap(), &[start as f32], rows, 7).into_iter().flatten().collect();
+        let n = ys.len() as f64;
+        let mean = ys.iter().sum::<f64>() / n;
+        let var = ys.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        let (want_mean, want_var) = (0.5 * mean_x, 0.25 * var_x);
+        assert!((mean - want_mean).abs() < 5.0 * (want_var / n).sqrt(), "mean {mean} vs {want_mean}");
+        assert!((var / want_var - 1.0).abs() < 0.05, "var {var} vs {want_var}");
+        // Rows differ: the noise is drawn per row.
+        assert!(ys.iter().any(|y| (y - ys[0]).abs() > 1e-4));
+    }
 }
 
 #[test]
@@ -387,7 +443,7 @@ fn the_shipped_afro_config_is_the_default_and_bad_keys_are_named() {
     let concat =
         afro_objective(&AfroConfig { idm_input: afro_models::afro::IdmInput::Concat, ..small_afro() }).unwrap();
     let w = concat.param("idm.0.weight").unwrap();
-    assert_eq!(w.ty.dims[0].size.known(), Some(2 * small_afro().encoder.out));
+    assert_eq!(w.ty.dims[0].size.known(), Some(2 * small_afro().encoder.out()));
     let e = afro_models::zoo::build("afro", Some("[fdm]\nheads = 3")).unwrap_err().to_string();
     assert!(e.contains("3 heads do not divide 256 features"), "{e}");
     let e = afro_models::zoo::build("afro", Some("idm_input = \"sum\"")).unwrap_err().to_string();

@@ -6,6 +6,7 @@ use afro_dsl::{Graph, OptimizerSpec};
 use afro_lowering::emit::example_inputs;
 use afro_lowering::{LowerOptions, Model, TrainStep};
 use afro_models::afro::{afro_objective, AfroConfig};
+use afro_models::encoder::EncoderConfig;
 use afro_models::policy::{policy_objective, PolicyConfig};
 use pyo3::prelude::*;
 use std::collections::BTreeMap;
@@ -28,6 +29,15 @@ pub struct Args {
     pub iters: usize,
     #[arg(long, value_parser = parse_compute, default_value = "f32")]
     pub compute: LowerOptions,
+    /// The point-cloud encoder of both cases.
+    #[arg(long, value_enum, default_value = "pointnet")]
+    pub encoder: EncoderArg,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum EncoderArg {
+    Pointnet,
+    PointTransformer,
 }
 
 struct Row {
@@ -73,13 +83,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.windows * a.pairs > 1 && a.policy_batch > 1 && a.iters > 0,
         "batch sizes must exceed 1 and --iters be positive"
     );
-    let afro = afro_objective(&AfroConfig { points: a.points, ..AfroConfig::default() })?;
-    let policy = policy_objective(&PolicyConfig { points: a.points, ..PolicyConfig::default() })?;
+    let encoder = match a.encoder {
+        EncoderArg::Pointnet => EncoderConfig::default(),
+        EncoderArg::PointTransformer => EncoderConfig::point_transformer(),
+    };
+    let afro = afro_objective(&AfroConfig { points: a.points, encoder: encoder.clone(), ..AfroConfig::default() })?;
+    let policy = policy_objective(&PolicyConfig { points: a.points, encoder, ..PolicyConfig::default() })?;
     with_python(|py| {
         let jax = py.import("jax")?;
         let kind: String = jax.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()?;
         let backend: String = jax.call_method0("default_backend")?.extract()?;
-        println!("afro bench models on {backend} ({kind}), compute {:?}", a.compute.compute);
+        println!("afro bench models on {backend} ({kind}), compute {:?}, encoder {:?}", a.compute.compute, a.encoder);
         let pairs = a.windows * a.pairs;
         let mut rows = vec![];
         let (c, s) = time_case(py, afro, pairs, a.iters, a.compute)?;

@@ -8,6 +8,7 @@ import functools
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -707,6 +708,91 @@ def test_top_k(largest, dim, axis, k):
     b = one_layer("top_k", ["b:4", "n:6"], values={"x": x}, dim=dim, k=k, largest=largest, out_dim="kk")
     order = np.argsort(-x if largest else x, axis=axis, kind="stable")
     ref = np.take(order, np.arange(k), axis=axis)
+    out = run(b)["y"]
+    assert out.dtype == np.int32
+    np.testing.assert_array_equal(out, ref)
+
+
+def _fps_reference(x, k, dtype=F64):
+    """Farthest point sampling by the definition, one cloud at a time, with distances in `dtype`."""
+    x = np.asarray(x, dtype)
+    out = np.zeros(x.shape[:-2] + (k,), np.int64)
+    for lead in np.ndindex(*x.shape[:-2]):
+        pts = x[lead]
+        picked = [0]
+        nearest = np.full(len(pts), np.inf, dtype)
+        for _ in range(k - 1):
+            last = pts[picked[-1]]
+            nearest = np.minimum(nearest, ((pts - last) ** 2).sum(axis=-1, dtype=dtype))
+            picked.append(int(np.argmax(nearest)))  # first maximum: ties go to the lowest index
+        out[lead] = picked
+    return out
+
+
+def _fps_model(shape, k, x=None, compute="f32"):
+    dims = [f"l{i}:{n}" for i, n in enumerate(shape[:-2])] + [f"pts:{shape[-2]}", f"xyz:{shape[-1]}"]
+    if x is None:
+        x = np.random.default_rng(11).standard_normal(shape).astype(np.float32)
+    layer = {"name": "y", "op": "farthest_point_sample", "input": "x", "dim": "pts", "k": k, "out_dim": "sel"}
+    return build([layer], {"x": dims}, "y", values={"x": x}, compute=compute)
+
+
+@pytest.mark.parametrize("shape,k", [((2, 3, 40, 3), 8), ((1, 64, 3), 64), ((40, 2), 1), ((5, 17, 4), 17)])
+def test_farthest_point_sample(shape, k):
+    b = _fps_model(shape, k)
+    out = run(b)["y"]
+    assert out.dtype == np.int32 and out.shape == shape[:-2] + (k,)
+    np.testing.assert_array_equal(out, _fps_reference(b.inputs["x"], k))
+    if k == shape[-2]:  # sampling every point visits each exactly once
+        for lead in np.ndindex(*shape[:-2]):
+            np.testing.assert_array_equal(np.sort(out[lead]), np.arange(k))
+
+
+def test_farthest_point_sample_by_hand():
+    # Points on a line at 0, 1, 2, 3, 10: start at 0; 10 (index 4) is farthest from it; then the nearest
+    # chosen point is 0 for 1, 2 and 3 (squared distances 1, 4, 9 vs 81, 64, 49 to 10), so 3 wins.
+    x = np.array([[0.0], [1.0], [2.0], [3.0], [10.0]], np.float32)
+    b = one_layer("farthest_point_sample", ["pts:5", "c:1"], values={"x": x}, dim="pts", k=3, out_dim="sel")
+    np.testing.assert_array_equal(run(b)["y"], [0, 4, 3])
+    # Equal distances: the lowest index wins (both ends of a symmetric set are 2 away from the middle).
+    x = np.array([[0.0, 0.0], [-2.0, 0.0], [2.0, 0.0], [0.0, 1.0]], np.float32)
+    b = one_layer("farthest_point_sample", ["pts:4", "c:2"], values={"x": x}, dim="pts", k=3, out_dim="sel")
+    np.testing.assert_array_equal(run(b)["y"], [0, 1, 2])
+
+
+def test_farthest_point_sample_under_jit_and_vmap():
+    b = _fps_model((3, 30, 3), 6)
+    fn = b.model.fn
+    clouds = np.random.default_rng(5).standard_normal((4, 3, 30, 3)).astype(np.float32)
+    jitted = jax.jit(fn)(b.params, {"x": clouds[0]})["y"]
+    np.testing.assert_array_equal(jitted, _fps_reference(clouds[0], 6))
+    # vmap adds a batch axis the graph does not declare; nested under jit as a training loop would use it.
+    mapped = jax.jit(jax.vmap(fn, in_axes=(None, 0)))(b.params, {"x": clouds})["y"]
+    assert mapped.shape == (4, 3, 6)
+    np.testing.assert_array_equal(mapped, _fps_reference(clouds, 6))
+
+
+def test_farthest_point_sample_gradient_flows_only_through_the_gather():
+    # sum(gather(x, fps(x))): the indices are constants to autodiff, so each picked point gets gradient 1.
+    layers = [{"name": "s", "op": "farthest_point_sample", "input": "x", "dim": "pts", "k": 4, "out_dim": "sel"},
+              {"name": "g", "op": "gather", "input": "x", "indices": "s", "dim": "pts"},
+              {"name": "y", "op": "reduce", "input": "g", "kind": "sum", "dims": ["l", "sel", "xyz"]}]
+    b = build(layers, {"x": ["l:2", "pts:10", "xyz:3"]}, "y")
+    grad = jax.jit(jax.grad(lambda x: b.model.fn(b.params, {"x": x})["y"]))(b.inputs["x"])
+    ref = np.zeros((2, 10, 3))
+    for lead, picked in enumerate(_fps_reference(b.inputs["x"], 4)):
+        ref[lead, picked] = 1.0
+    np.testing.assert_array_equal(grad, ref)
+
+
+def test_farthest_point_sample_bf16_picks_like_f32():
+    # Multiples of 1/8 below 8 survive the cast of the inputs to bf16, and their squared distances are exact
+    # in f32 but not in bf16: the picks match the float64 reference only if the distances are taken in f32.
+    x = (np.random.default_rng(0).integers(-64, 64, size=(4, 64, 3)) / 8).astype(np.float32)
+    ref = _fps_reference(x, 24)
+    # The case does tell the two apart: bf16 distances pick other points in some of the clouds.
+    assert (_fps_reference(x, 24, jnp.bfloat16) != ref).any()
+    b = _fps_model((4, 64, 3), 24, x=x, compute="bf16")
     out = run(b)["y"]
     assert out.dtype == np.int32
     np.testing.assert_array_equal(out, ref)
