@@ -32,6 +32,11 @@ pub enum Command {
     /// Benchmarks that print ratios against a baseline measured in the same process.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Scripted-expert demonstrations with point clouds from batched MJX rollouts, as an MCAP dataset.
+    Demos(cmd::demos::Args),
+    /// Episode dataset files (MCAP): inspect them.
+    #[command(subcommand)]
+    Data(cmd::data::DataCommand),
 }
 
 /// Parses `argv` (program name first) and runs the command; returns the process exit code.
@@ -56,6 +61,8 @@ pub fn run(argv: Vec<String>) -> i32 {
         Command::Compile(a) => cmd::compile::run(a),
         Command::Fit(a) => cmd::fit::run(a),
         Command::Bench(b) => bench::run(b),
+        Command::Demos(a) => cmd::demos::run(a),
+        Command::Data(d) => cmd::data::run(d),
     };
     match result {
         Ok(()) => 0,

@@ -80,3 +80,55 @@ fn fit_lowers_the_loss() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("held-out loss"), "{}", text(&o));
 }
+
+#[test]
+fn data_inspect_reads_the_sample() {
+    let dir = std::env::temp_dir().join(format!("afro-cli-data-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sample = dir.join("sample.mcap");
+    let o = afro(&["data", "write-sample", sample.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = afro(&["data", "inspect", sample.to_str().unwrap(), "--verify"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = String::from_utf8_lossy(&o.stdout).to_string();
+    for want in [
+        "task             sample",
+        "episodes         3",
+        "steps/episode    min 3, mean 5.00, max 7 (15 steps)",
+        "success rate     66.7% (2 of 3)",
+        "points/cloud     8",
+        "agent_pos dim    3",
+        "action dim       2",
+        "camera.fovy      45",
+        "zstd",
+        "verified         3 episodes, 15 steps decoded",
+    ] {
+        assert!(t.contains(want), "missing `{want}` in:\n{t}");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn data_inspect_bad_files_exit_1_with_one_line() {
+    let dir = std::env::temp_dir().join(format!("afro-cli-data-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let sample = dir.join("sample.mcap");
+    assert!(afro(&["data", "write-sample", sample.to_str().unwrap()]).status.success());
+    let bytes = std::fs::read(&sample).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let missing = dir.join("missing.mcap");
+    for (file, want) in [
+        (missing.to_str().unwrap(), "missing.mcap: no such file".to_string()),
+        ("Cargo.toml", "Cargo.toml is not an MCAP file: it starts with".to_string()),
+        (cut.to_str().unwrap(), format!("cut.mcap is truncated: the file is {} bytes", bytes.len() / 2)),
+    ] {
+        let o = afro(&["data", "inspect", file]);
+        assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(err.starts_with("error: ") && err.contains(&want), "want `{want}` in: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+        assert!(o.stdout.is_empty(), "{}", text(&o));
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}

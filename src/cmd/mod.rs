@@ -1,6 +1,8 @@
 //! One module per subcommand.
 
 pub mod compile;
+pub mod data;
+pub mod demos;
 pub mod doctor;
 pub mod fit;
 

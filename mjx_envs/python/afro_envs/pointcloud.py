@@ -1,0 +1,162 @@
+"""Point clouds on the accelerator: depth from MJX's Warp renderer (BVH ray tracing, meshes included), back-
+projection through the camera, the reference crop box and farthest point sampling, batched over environments.
+
+Camera model (mujoco_warp's): a pinhole looking down -z with y up; pixel (i, j) (row, column) has the ray
+((2 (j + 0.5) / W - 1) tan(fovy / 2) aspect, (1 - 2 (i + 0.5) / H) tan(fovy / 2), -1) in the camera frame, and
+depth is planar (distance along the optical axis; 0 where the ray hits nothing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+
+def _rx(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    """Which camera renders, where it is moved to, and how its points are cropped and sampled."""
+
+    name: str = "corner2"
+    pos: tuple[float, float, float] | None = (0.6, 0.295, 0.8)  # the reference moves corner2 here
+    fovy: float | None = 60.0
+    width: int = 128
+    height: int = 128
+    near: float = 0.1  # clip distances as fractions of the model extent (MuJoCo's convention)
+    far: float = 1.5
+    # Crop box in the reference frame: camera-frame points (MuJoCo's: x right, y up, looking down -z) rotated by
+    # Rx(-61.4 deg) Ry(-7 deg), which levels corner2's view (DP3/AFRO's MetaWorld frame; measured here: this box
+    # keeps the table top and everything on it, and drops the floor and walls).
+    crop_rotation: tuple[tuple[float, ...], ...] = tuple(tuple(float(v) for v in row) for row in _rx(-61.4) @ _ry(-7.0))
+    crop_min: tuple[float, float, float] = (-0.5, -1.5, -0.795)
+    crop_max: tuple[float, float, float] = (1.0, -0.4, 100.0)
+    points: int = 512
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def place_camera(m: mujoco.MjModel, cam: CameraSpec) -> int:
+    """Moves and re-aims the named camera in `m` as the spec says; returns its id."""
+    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+    if cid < 0:
+        names = [m.camera(i).name for i in range(m.ncam)]
+        raise KeyError(f"no camera `{cam.name}` in the scene (cameras: {', '.join(names)})")
+    if cam.pos is not None:
+        m.cam_pos[cid] = cam.pos
+    if cam.fovy is not None:
+        m.cam_fovy[cid] = cam.fovy
+    return int(cid)
+
+
+def pixel_rays(cam: CameraSpec, fovy: float) -> np.ndarray:
+    """Camera-frame directions [H * W, 3] scaled so that z = -1 (multiply by planar depth to get points)."""
+    t = math.tan(math.radians(fovy) / 2)
+    aspect = cam.width / cam.height
+    j = (np.arange(cam.width) + 0.5) / cam.width
+    i = (np.arange(cam.height) + 0.5) / cam.height
+    x = (2 * j - 1) * t * aspect
+    y = (1 - 2 * i) * t
+    xx, yy = np.meshgrid(x, y)  # row-major: pixel (i, j) at index i * W + j
+    return np.stack([xx.ravel(), yy.ravel(), -np.ones(xx.size)], axis=-1)
+
+
+def back_project(depth: jax.Array, rays: jax.Array, cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
+    """World points [P, 3] from planar depth [P] (0 = miss) along camera rays [P, 3]."""
+    local = rays * depth[:, None]
+    return cam_xpos + local @ cam_xmat.reshape(3, 3).T
+
+
+def farthest_point_sample(points: jax.Array, valid: jax.Array, k: int) -> jax.Array:
+    """Indices [k] of farthest point sampling over the valid points (start: the first valid one). With fewer
+    than k valid points the rest repeat chosen ones."""
+    first = jnp.argmax(valid)
+    inf = jnp.array(jnp.inf, points.dtype)
+    dist = jnp.where(valid, inf, -inf)
+
+    def body(i, carry):
+        idx, dist = carry
+        last = points[idx[i - 1]]
+        d = jnp.sum((points - last) ** 2, axis=-1)
+        dist = jnp.minimum(dist, jnp.where(valid, d, -inf))
+        return idx.at[i].set(jnp.argmax(dist)), dist
+
+    idx = jnp.zeros(k, jnp.int32).at[0].set(first)
+    dist = jnp.minimum(dist, jnp.where(valid, jnp.sum((points - points[first]) ** 2, -1), -inf))
+    idx, _ = jax.lax.fori_loop(1, k, body, (idx, dist))
+    return idx
+
+
+class PointCloudRenderer:
+    """Renders `nworld` environments' point clouds in one call (the Warp render context has a fixed world count)."""
+
+    def __init__(self, mj_model: mujoco.MjModel, mjx_model, nworld: int, cam: CameraSpec = CameraSpec()):
+        """`mj_model` / `mjx_model`: the environment's models, with the camera already placed (`place_camera`
+        before `mjx.put_model`, as MetaWorldEnv does when given a camera)."""
+        self.cam = cam
+        self.cam_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+        if cam.pos is not None and not np.allclose(mj_model.cam_pos[self.cam_id], cam.pos):
+            raise ValueError(f"camera `{cam.name}` is not placed: build the environment with this CameraSpec")
+        ncam = mj_model.ncam
+        self.ctx = mjx.create_render_context(
+            mj_model,
+            nworld=nworld,
+            cam_res=(cam.width, cam.height),
+            render_rgb=[False] * ncam,
+            render_depth=[i == self.cam_id for i in range(ncam)],
+            cam_active=[i == self.cam_id for i in range(ncam)],
+            use_textures=False,
+            use_shadows=False,
+        )
+        self.mjx_model = mjx_model
+        self.rays = jnp.asarray(pixel_rays(cam, float(mj_model.cam_fovy[self.cam_id])), jnp.float32)
+        extent = float(mj_model.stat.extent)
+        self.near, self.far = cam.near * extent, cam.far * extent
+        self.nworld = nworld
+
+    def depth(self, data) -> tuple[jax.Array, object]:
+        """Planar depth [nworld, H * W] for batched `data`; returns the updated data (render token)."""
+        from mujoco.mjx._src import render_util  # pylint: disable=import-outside-toplevel
+
+        rc = self.ctx.pytree()
+
+        def one(d):
+            d = mjx.refit_bvh(self.mjx_model, d, rc)
+            _, depth, d = mjx.render(self.mjx_model, d, rc)
+            return depth, d
+
+        raw, data = jax.vmap(one)(data)
+        # Unscaled depth: get_depth divides by depth_scale and clips to [0, 1], so pass a scale above `far`.
+        scale = 10.0 * self.far
+        # Only this camera is active, so its buffer is the first (get_depth indexes active cameras).
+        d = render_util.get_depth(rc, 0, raw, scale)[..., 0] * scale
+        return d.reshape(d.shape[0], -1), data
+
+    def points(self, depth: jax.Array, data) -> jax.Array:
+        """[nworld, k, 3] points in the world frame, cropped in the reference frame and farthest-point sampled."""
+        rot = jnp.asarray(self.cam.crop_rotation, jnp.float32)
+        lo, hi = jnp.asarray(self.cam.crop_min), jnp.asarray(self.cam.crop_max)
+
+        def one(dep, xpos, xmat):
+            pts = back_project(dep, self.rays, xpos, xmat)
+            ref = (self.rays * dep[:, None]) @ rot.T  # camera frame, then the reference rotation
+            valid = (dep > self.near) & (dep < self.far) & jnp.all((ref >= lo) & (ref <= hi), axis=-1)
+            idx = farthest_point_sample(pts, valid, self.cam.points)
+            return pts[idx]
+
+        return jax.vmap(one)(depth, data.cam_xpos[:, self.cam_id], data.cam_xmat[:, self.cam_id])

@@ -1,0 +1,67 @@
+"""Batched expert rollouts with point clouds: one jitted scan over a batch of episodes on the device.
+
+Episode i of a seed starts from `fold_in(key(seed), i)`, so an episode's reset does not depend on the batch it
+ran in. Per step t the record holds what the policy saw before acting (point cloud, agent_pos, obs), the action,
+and the reward and success after the step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.wrappers.training import VmapWrapper
+
+from . import experts, tasks
+from .metaworld_env import FRAME_SKIP, MetaWorldEnv
+from .pointcloud import CameraSpec, PointCloudRenderer
+
+
+def episode_keys(seed: int, first: int, count: int) -> jax.Array:
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(first, first + count))
+
+
+class ExpertCollector:
+    """Rolls out the task's scripted expert on `batch` environments for the task's episode cap."""
+
+    def __init__(self, task: str, batch: int, points: int = 512, impl: str = "warp", steps: int | None = None):
+        self.camera = CameraSpec(points=points) if points > 0 else None
+        self.env = MetaWorldEnv(tasks.get(task), impl=impl, camera=self.camera)
+        self.batch = batch
+        self.steps = steps or self.env.task.max_steps
+        self.dt = float(self.env.mj_model.opt.timestep) * FRAME_SKIP
+        renderer = PointCloudRenderer(self.env.mj_model, self.env.mjx_model, batch, self.camera) if points > 0 else None
+        venv = VmapWrapper(self.env)
+        expert = jax.vmap(experts.EXPERTS[task])
+        s = self.env.scene
+        hand, right, left = s.body("hand"), s.site("rightEndEffector"), s.site("leftEndEffector")
+
+        def body(state, _):
+            d = state.pipeline_state
+            rec = {}
+            if renderer is not None:
+                depth, d = renderer.depth(d)
+                rec["point_cloud"] = renderer.points(depth, d)
+            # agent_pos (9): end-effector position, right and left finger sites (the reference's state input).
+            rec["agent_pos"] = jnp.concatenate([d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]], -1)
+            rec["obs"] = state.obs
+            action = expert(state.obs)
+            nxt = venv.step(state.replace(pipeline_state=d), action)
+            rec.update(action=action, reward=nxt.reward, success=nxt.metrics["success"])
+            return nxt, rec
+
+        def run(keys):
+            state = venv.reset(keys)
+            _, traj = jax.lax.scan(body, state, None, length=self.steps)
+            return traj
+
+        self._run = jax.jit(run)
+
+    def camera_info(self) -> dict:
+        return {} if self.camera is None else self.camera.to_dict()
+
+    def collect(self, seed: int, first: int) -> dict[str, np.ndarray]:
+        """Episodes first .. first + batch - 1 of `seed`: arrays [batch, steps, ...] (float32)."""
+        traj = self._run(episode_keys(seed, first, self.batch))
+        return {k: np.ascontiguousarray(np.swapaxes(np.asarray(v, np.float32), 0, 1)) for k, v in traj.items()}

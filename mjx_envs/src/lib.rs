@@ -1,0 +1,12 @@
+//! afro-envs: the MetaWorld tasks of the paper as vectorised MJX environments.
+//!
+//! - [`registry`]: the task list (names, difficulty split, episode cap) owned by Rust;
+//! - [`python`]: the JAX side (environments, experts, point clouds, rollouts) ships inside this crate as Python
+//!   sources and is imported into the running interpreter on demand;
+//! - [`rollout`]: batched expert rollouts with point clouds, returned to Rust as flat arrays.
+
+pub mod python;
+pub mod registry;
+pub mod rollout;
+
+pub use registry::{Difficulty, Task, TASKS};

@@ -1,0 +1,74 @@
+//! The paper's MetaWorld tasks (Easy 3, Medium 6, Hard 2, Very hard 3) and their protocol settings.
+
+use serde::Serialize;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Difficulty {
+    Easy,
+    Medium,
+    Hard,
+    VeryHard,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Task {
+    pub name: &'static str,
+    pub difficulty: Difficulty,
+    /// metaworld's environment id (goal-observable v3).
+    pub metaworld_id: &'static str,
+    /// Episode cap of the reference protocol (metaworld's own is 500).
+    pub max_steps: usize,
+}
+
+const fn task(name: &'static str, difficulty: Difficulty, metaworld_id: &'static str) -> Task {
+    Task { name, difficulty, metaworld_id, max_steps: 200 }
+}
+
+use Difficulty::*;
+
+pub const TASKS: &[Task] = &[
+    task("dial-turn", Easy, "dial-turn-v3"),
+    task("handle-press", Easy, "handle-press-v3"),
+    task("peg-unplug-side", Easy, "peg-unplug-side-v3"),
+    task("bin-picking", Medium, "bin-picking-v3"),
+    task("coffee-pull", Medium, "coffee-pull-v3"),
+    task("peg-insert-side", Medium, "peg-insert-side-v3"),
+    task("push-wall", Medium, "push-wall-v3"),
+    task("soccer", Medium, "soccer-v3"),
+    task("sweep", Medium, "sweep-v3"),
+    task("pick-out-of-hole", Hard, "pick-out-of-hole-v3"),
+    task("push", Hard, "push-v3"),
+    task("stick-pull", VeryHard, "stick-pull-v3"),
+    task("stick-push", VeryHard, "stick-push-v3"),
+    task("pick-place-wall", VeryHard, "pick-place-wall-v3"),
+];
+
+#[derive(Debug, thiserror::Error)]
+#[error("unknown task `{name}` (tasks: {known})")]
+pub struct UnknownTask {
+    pub name: String,
+    pub known: String,
+}
+
+/// The task of that name.
+pub fn find(name: &str) -> Result<&'static Task, UnknownTask> {
+    TASKS.iter().find(|t| t.name == name).ok_or_else(|| UnknownTask {
+        name: name.to_string(),
+        known: TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_split_has_14_tasks() {
+        let count = |d| TASKS.iter().filter(|t| t.difficulty == d).count();
+        assert_eq!((count(Easy), count(Medium), count(Hard), count(VeryHard)), (3, 6, 2, 3));
+        assert!(TASKS.iter().all(|t| t.metaworld_id == format!("{}-v3", t.name)));
+        let e = find("pushh").unwrap_err().to_string();
+        assert!(e.starts_with("unknown task `pushh` (tasks: dial-turn, "), "{e}");
+    }
+}

@@ -1,0 +1,87 @@
+//! Expert rollouts on the device, brought back to Rust as flat f32 arrays.
+
+use crate::python::import;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+
+/// One batch of episodes, each array laid out [episode, step, ...] (row-major).
+#[derive(Clone, Debug, Default)]
+pub struct RolloutBatch {
+    pub episodes: usize,
+    pub steps: usize,
+    pub points: usize,
+    pub point_cloud: Vec<f32>,
+    pub agent_pos: Vec<f32>,
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub success: Vec<f32>,
+}
+
+impl RolloutBatch {
+    pub fn agent_pos_dim(&self) -> usize {
+        self.agent_pos.len() / (self.episodes * self.steps).max(1)
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action.len() / (self.episodes * self.steps).max(1)
+    }
+
+    /// Row `step` of episode `ep` of an array with `width` values per step.
+    pub fn row<'a>(&self, data: &'a [f32], width: usize, ep: usize, step: usize) -> &'a [f32] {
+        let at = (ep * self.steps + step) * width;
+        &data[at..at + width]
+    }
+}
+
+/// A jitted expert rollout for one task and batch size (compiled on the first call).
+pub struct ExpertCollector {
+    inner: Py<PyAny>,
+    pub batch: usize,
+    pub steps: usize,
+    pub points: usize,
+    /// Seconds per environment step.
+    pub dt: f64,
+}
+
+fn floats(d: &Bound<'_, PyDict>, key: &str) -> PyResult<Vec<f32>> {
+    let Some(a) = d.get_item(key)? else { return Ok(vec![]) };
+    let bytes = a.call_method0("tobytes")?;
+    let bytes = bytes.cast::<PyBytes>()?.as_bytes();
+    Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+impl ExpertCollector {
+    pub fn new(py: Python<'_>, task: &str, batch: usize, points: usize, steps: Option<usize>) -> PyResult<Self> {
+        let m = import(py, "rollout")?;
+        let kw = PyDict::new(py);
+        kw.set_item("points", points)?;
+        kw.set_item("steps", steps)?;
+        let inner = m.getattr("ExpertCollector")?.call((task, batch), Some(&kw))?;
+        let steps: usize = inner.getattr("steps")?.extract()?;
+        let dt: f64 = inner.getattr("dt")?.extract()?;
+        Ok(ExpertCollector { inner: inner.unbind(), batch, steps, points, dt })
+    }
+
+    /// The camera and crop settings (for the dataset's metadata), as strings.
+    pub fn camera_info(&self, py: Python<'_>) -> PyResult<Vec<(String, String)>> {
+        let d = self.inner.bind(py).call_method0("camera_info")?.cast_into::<PyDict>()?;
+        d.iter().map(|(k, v)| Ok((k.extract()?, v.str()?.extract()?))).collect()
+    }
+
+    /// Episodes `first .. first + batch` of `seed`.
+    pub fn collect(&self, py: Python<'_>, seed: u64, first: usize) -> PyResult<RolloutBatch> {
+        let d = self.inner.bind(py).call_method1("collect", (seed, first))?.cast_into::<PyDict>()?;
+        Ok(RolloutBatch {
+            episodes: self.batch,
+            steps: self.steps,
+            points: self.points,
+            point_cloud: floats(&d, "point_cloud")?,
+            agent_pos: floats(&d, "agent_pos")?,
+            obs: floats(&d, "obs")?,
+            action: floats(&d, "action")?,
+            reward: floats(&d, "reward")?,
+            success: floats(&d, "success")?,
+        })
+    }
+}

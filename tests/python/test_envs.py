@@ -1,0 +1,160 @@
+"""MJX environments and accelerator point clouds (mjx_envs/python/afro_envs), on impl 'warp' on the CPU.
+
+- A known scene (a box on a plane, seen by a camera straight above and one at an angle): every back-projected
+  point lies on the plane or on the box's surface, and the box's top face is where its geometry puts it.
+- The push task: batched reset and steps give finite observations, the hand follows the commanded direction,
+  and a jitted rollout of the expert returns arrays of the documented shapes.
+- The reference crop: on push, it keeps the table top and the object and drops everything below the table.
+
+The first warp compile of a scene takes minutes on CPU; kernels are cached in ~/.cache/warp.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "mjx_envs" / "python"))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from afro_envs import pointcloud, tasks  # noqa: E402
+from afro_envs.metaworld_env import MetaWorldEnv, rotmat_to_quat_xyzw  # noqa: E402
+
+BOX_HALF = (0.10, 0.05, 0.04)
+BOX_CENTRE = (0.05, -0.02, 0.04)  # resting on the plane z = 0
+
+SCENE = f"""
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <body name="box" pos="{' '.join(map(str, BOX_CENTRE))}">
+      <freejoint/>
+      <geom name="box" type="box" size="{' '.join(map(str, BOX_HALF))}"/>
+    </body>
+    <camera name="top" pos="0 0 1" xyaxes="1 0 0 0 1 0" fovy="50"/>
+    <camera name="oblique" pos="0.6 -0.5 0.7" xyaxes="0.64 0.77 0 -0.45 0.37 0.81" fovy="55"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _on_box_surface(p, tol):
+    c, h = np.asarray(BOX_CENTRE), np.asarray(BOX_HALF)
+    d = np.abs(p - c) - h  # <= 0 inside the box along each axis
+    inside = np.all(d <= tol, axis=-1)
+    on_face = np.any(np.abs(d) <= tol, axis=-1)
+    return inside & on_face
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    m = mujoco.MjModel.from_xml_string(SCENE)
+    mx = mjx.put_model(m, impl="warp")
+    d = mjx.make_data(m, impl="warp", naconmax=8, njmax=16)
+    d = jax.jit(mjx.forward)(mx, d)  # positions only: the box rests where the scene puts it
+    return m, mx, d
+
+
+@pytest.mark.parametrize("cam_name", ["top", "oblique"])
+def test_box_on_plane_points_lie_on_the_geometry(box_scene, cam_name):
+    m, mx, d = box_scene
+    # No crop (identity frame, unbounded box), no extent clipping beyond the scene.
+    cam = pointcloud.CameraSpec(name=cam_name, pos=None, fovy=None, width=64, height=64, near=0.0, far=10.0,
+                                crop_rotation=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)),
+                                crop_min=(-1e9, -1e9, -1e9), crop_max=(1e9, 1e9, 1e9), points=256)
+    r = pointcloud.PointCloudRenderer(m, mx, 1, cam)
+    batched = jax.jit(jax.vmap(lambda _: d))(jnp.arange(1))  # a batch of one world, as an env's reset makes
+    depth, _ = jax.jit(r.depth)(batched)
+    depth = np.asarray(depth[0])
+    assert (depth > 0).mean() > 0.8, "the camera sees the scene"
+    cid = r.cam_id
+    pts = np.asarray(pointcloud.back_project(jnp.asarray(depth), r.rays, d.cam_xpos[cid], d.cam_xmat[cid]))
+    pts = pts[depth > 0]
+    tol = 2e-3
+    on_plane = np.abs(pts[:, 2]) <= tol
+    on_box = _on_box_surface(pts, tol)
+    assert np.all(on_plane | on_box), f"{np.sum(~(on_plane | on_box))} points off the geometry"
+    # The box's top face (z = 0.08) is seen, and over the box's footprint nothing is below it from above.
+    top = np.abs(pts[:, 2] - 2 * BOX_HALF[2]) <= tol
+    assert top.sum() > 20
+    xy = np.abs(pts[top, :2] - np.asarray(BOX_CENTRE[:2]))
+    assert np.all(xy <= np.asarray(BOX_HALF[:2]) + tol)
+    # Farthest point sampling returns the requested number of points, all on the geometry.
+    sampled = np.asarray(jax.jit(r.points)(jnp.asarray(depth)[None], batched)[0])
+    assert sampled.shape == (256, 3)
+    assert np.all((np.abs(sampled[:, 2]) <= tol) | _on_box_surface(sampled, tol))
+
+
+def test_rotmat_to_quat_matches_scipy_sign_convention():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    for q in rng.normal(size=(200, 4)):
+        q /= np.linalg.norm(q)
+        r = Rotation.from_quat(q).as_matrix()
+        want = Rotation.from_matrix(r).as_quat()
+        got = np.asarray(rotmat_to_quat_xyzw(jnp.asarray(r, jnp.float32)))
+        np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def push_env():
+    return MetaWorldEnv(tasks.get("push"), camera=pointcloud.CameraSpec())
+
+
+def test_push_reset_and_steps(push_env):
+    from brax.envs.wrappers.training import VmapWrapper
+
+    env = VmapWrapper(push_env)
+    s = jax.jit(env.reset)(jax.random.split(jax.random.key(3), 2))
+    obs0 = np.asarray(s.obs)
+    assert obs0.shape == (2, 39) and np.all(np.isfinite(obs0))
+    np.testing.assert_allclose(obs0[:, :18], obs0[:, 18:36])  # the first previous frame is the current one
+    lo, hi = np.array([-0.1, 0.6]), np.array([0.1, 0.7])
+    assert np.all((obs0[:, 4:6] >= lo - 1e-6) & (obs0[:, 4:6] <= hi + 1e-6)), obs0[:, 4:6]
+    assert np.all(np.linalg.norm(obs0[:, 4:6] - obs0[:, 36:38], axis=1) >= 0.15 - 1e-6)
+    step = jax.jit(env.step)
+    action = jnp.array([[1.0, 0.0, 0.0, -1.0], [0.0, 0.0, 1.0, -1.0]])
+    for _ in range(3):
+        s = step(s, action)
+    obs = np.asarray(s.obs)
+    assert np.all(np.isfinite(obs))
+    moved = obs[:, :3] - obs0[:, :3]
+    # The mocap moves 1 cm per step; the hand follows through the weld with a lag.
+    assert moved[0, 0] > 0.005 and abs(moved[0, 0]) > 3 * np.abs(moved[0, 1:]).max(), moved  # +x commanded
+    assert moved[1, 2] > 0.005 and abs(moved[1, 2]) > 3 * np.abs(moved[1, :2]).max(), moved  # +z commanded
+    assert np.asarray(s.metrics["success"]).shape == (2,)
+
+
+def test_reference_crop_keeps_the_table_top_and_the_object(push_env):
+    env = push_env
+    s = jax.jit(env.reset)(jax.random.key(0))
+    batched = jax.jit(jax.vmap(lambda _: s.pipeline_state))(jnp.arange(1))
+    r = pointcloud.PointCloudRenderer(env.mj_model, env.mjx_model, 1, pointcloud.CameraSpec(points=512))
+    depth, _ = jax.jit(r.depth)(batched)
+    pts = np.asarray(jax.jit(r.points)(depth, batched)[0])
+    assert pts.shape == (512, 3)
+    assert pts[:, 2].min() > -0.01, "nothing below the table top"
+    obj = np.asarray(s.obs[4:7])
+    assert (np.linalg.norm(pts - obj, axis=1) < 0.05).sum() >= 3, "the puck is in the cloud"
+
+
+def test_expert_rollout_shapes():
+    from afro_envs.rollout import ExpertCollector
+
+    c = ExpertCollector("push", batch=2, points=64, steps=4)
+    out = c.collect(seed=0, first=0)
+    assert out["point_cloud"].shape == (2, 4, 64, 3)
+    assert out["agent_pos"].shape == (2, 4, 9) and out["action"].shape == (2, 4, 4)
+    assert out["reward"].shape == (2, 4) and out["success"].shape == (2, 4)
+    # agent_pos starts with the hand position, which is the observation's first three entries.
+    np.testing.assert_allclose(out["agent_pos"][..., :3], out["obs"][..., :3], atol=1e-6)
+    # Episode i of a seed does not depend on the batch it ran in.
+    again = ExpertCollector("push", batch=1, points=0, steps=2).collect(seed=0, first=1)
+    np.testing.assert_allclose(again["obs"][0, 0], out["obs"][1, 0], atol=1e-5)
