@@ -1,5 +1,6 @@
 //! `afro bench ...`: each benchmark prints ratios against a baseline timed in the same process.
 
+pub mod envs;
 pub mod lowering;
 pub mod models;
 
@@ -7,12 +8,15 @@ pub mod models;
 pub enum BenchCommand {
     /// Lowered specs (3-layer MLP, DiT block) against the same functions written directly in JAX.
     Lowering(lowering::Args),
+    /// Batched MJX expert rollouts with point clouds against batch size (baseline: metaworld's CPU env).
+    Envs(envs::Args),
     /// AFRO pretraining step and DP3 policy train step throughput (paper sizes by default).
     Models(models::Args),
 }
 
 pub fn run(b: BenchCommand) -> anyhow::Result<()> {
     match b {
+        BenchCommand::Envs(a) => envs::run(a),
         BenchCommand::Lowering(a) => lowering::run(a),
         BenchCommand::Models(a) => models::run(a),
     }

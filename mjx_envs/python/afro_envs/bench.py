@@ -1,0 +1,92 @@
+"""`afro bench envs`: env-steps/s of batched MJX rollouts with point clouds, and the baseline measured in the same
+process: metaworld's own CPU env stepping one environment and producing a depth image per step (mujoco's OpenGL
+renderer when a GL context can be made, else mujoco's C ray caster mj_multiRay over the same 128x128 rays)."""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+
+from . import experts
+from .pointcloud import CameraSpec, pixel_rays, place_camera
+from .rollout import ExpertCollector
+
+
+def mjx_rollout(task: str, batch: int, steps: int, points: int) -> dict:
+    t0 = time.perf_counter()
+    c = ExpertCollector(task, batch, points=points, steps=steps)
+    build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    c.collect(seed=0, first=0)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    c.collect(seed=1, first=0)
+    run = time.perf_counter() - t0
+    return {"batch": batch, "steps": steps, "build_s": build, "compile_s": max(first - run, 0.0), "run_s": run,
+            "env_steps_per_s": batch * steps / run}
+
+
+def _fix_metaworld_welds():
+    """metaworld 3.1.1 writes 11 weld values into mujoco 3.17's 12-entry eq_data rows; write the first 11."""
+    from metaworld.sawyer_xyz_env import SawyerMocapBase  # pylint: disable=import-outside-toplevel
+
+    def reset_mocap_welds(self):
+        m = self.model
+        for i in range(m.neq):
+            if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
+                m.eq_data[i, :11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]
+
+    SawyerMocapBase.reset_mocap_welds = reset_mocap_welds
+
+
+class _RayDepth:
+    """Depth by casting the camera's pixel rays in C (mj_multiRay), for hosts without OpenGL."""
+
+    def __init__(self, m: mujoco.MjModel, cam: CameraSpec):
+        self.m, self.cid = m, place_camera(m, cam)
+        self.local = pixel_rays(cam, float(m.cam_fovy[self.cid]))
+        self.n = self.local.shape[0]
+        self.geomid = np.zeros(self.n, np.int32)
+        self.dist = np.zeros(self.n)
+
+    def __call__(self, d: mujoco.MjData) -> np.ndarray:
+        rot = d.cam_xmat[self.cid].reshape(3, 3)
+        vec = (self.local @ rot.T).ravel()
+        mujoco.mj_multiRay(self.m, d, d.cam_xpos[self.cid], vec, None, 1, -1, self.geomid, self.dist, None,
+                           self.n, 10.0)
+        return self.dist
+
+
+def metaworld_cpu(task: str, steps: int, cam: CameraSpec = CameraSpec()) -> dict:
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE  # pylint: disable=import-outside-toplevel
+
+    _fix_metaworld_welds()
+    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
+    env._freeze_rand_vec = False  # pylint: disable=protected-access
+    obs, _ = env.reset()
+    try:
+        renderer = mujoco.Renderer(env.model, cam.height, cam.width)
+        renderer.enable_depth_rendering()
+        cid = place_camera(env.model, cam)
+
+        def depth():
+            renderer.update_scene(env.data, camera=cid)
+            return renderer.render()
+
+        source = "mujoco.Renderer (OpenGL)"
+    except Exception:  # no GL context on this host
+        ray = _RayDepth(env.model, cam)
+
+        def depth():
+            return ray(env.data)
+
+        source = "mj_multiRay (no OpenGL here)"
+    policy = experts.EXPERTS[task]
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        depth()
+        obs, *_ = env.step(np.asarray(policy(obs)))
+    run = time.perf_counter() - t0
+    return {"batch": 1, "steps": steps, "run_s": run, "env_steps_per_s": steps / run, "depth": source}
