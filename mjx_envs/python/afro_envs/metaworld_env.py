@@ -103,7 +103,8 @@ class TaskDef:
     hand_high: tuple[float, float, float]
     # (scene, key, template qpos, template mocap_pos) -> Reset
     reset: Callable[[Scene, jax.Array, jax.Array, jax.Array], Reset]
-    # (scene, data) -> (positions [3k], quaternions xyzw [4k])
+    # (scene, data) -> (positions [3k], quaternions [4k]) as metaworld observes them: (x, y, z, w) where it converts
+    # a rotation matrix with scipy, MuJoCo's (w, x, y, z) where it reads xquat, zeros where it observes none
     objects: Callable[[Scene, Any], tuple[jax.Array, jax.Array]]
     # (scene, obs [39], data, info) -> bool
     success: Callable[[Scene, jax.Array, Any, dict], jax.Array]
