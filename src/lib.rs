@@ -34,6 +34,8 @@ pub enum Command {
     Bench(bench::BenchCommand),
     /// Scripted-expert demonstrations with point clouds from batched MJX rollouts, as an MCAP dataset.
     Demos(cmd::demos::Args),
+    /// Scripted-expert success per task on the MJX environments next to metaworld's own CPU env (report).
+    Fidelity(cmd::fidelity::Args),
     /// Episode dataset files (MCAP): inspect them.
     #[command(subcommand)]
     Data(cmd::data::DataCommand),
@@ -62,6 +64,7 @@ pub fn run(argv: Vec<String>) -> i32 {
         Command::Fit(a) => cmd::fit::run(a),
         Command::Bench(b) => bench::run(b),
         Command::Demos(a) => cmd::demos::run(a),
+        Command::Fidelity(a) => cmd::fidelity::run(a),
         Command::Data(d) => cmd::data::run(d),
     };
     match result {

@@ -132,3 +132,21 @@ fn data_inspect_bad_files_exit_1_with_one_line() {
     }
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn env_commands_reject_unknown_tasks_before_starting_python() {
+    for args in [
+        &["demos", "--task", "pushh", "--out", "/tmp/afro-never"][..],
+        &["fidelity", "--tasks", "push,sweeep", "--out", "/tmp/afro-never"][..],
+        &["bench", "envs", "--task", "door"][..],
+    ] {
+        let o = afro(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", text(&o));
+        let t = text(&o);
+        assert!(t.starts_with("error: unknown task `") && t.contains("(tasks: dial-turn, handle-press"), "{t}");
+        assert_eq!(t.lines().count(), 1, "{t}");
+    }
+    assert!(!std::path::Path::new("/tmp/afro-never").exists(), "nothing is created for a bad task");
+    let o = afro(&["demos", "--task", "list", "--out", "/tmp/afro-never"]);
+    assert!(o.status.success() && text(&o).contains("stick-push"), "{}", text(&o));
+}

@@ -105,7 +105,7 @@ def test_rotmat_to_quat_matches_scipy_sign_convention():
 
 @pytest.fixture(scope="module")
 def push_env():
-    return MetaWorldEnv(tasks.get("push"), camera=pointcloud.CameraSpec())
+    return MetaWorldEnv(tasks.get("push"), batch=2, camera=pointcloud.CameraSpec())
 
 
 def test_push_reset_and_steps(push_env):

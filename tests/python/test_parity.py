@@ -30,7 +30,7 @@ def test_push_mjx_warp_tracks_native_mujoco():
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(state.pipeline_state.qpos)
-    d.qvel[:] = 0.0
+    d.qvel[:] = np.asarray(state.pipeline_state.qvel)
     d.mocap_pos[:] = np.asarray(state.pipeline_state.mocap_pos)
     d.mocap_quat[:] = np.asarray(state.pipeline_state.mocap_quat)
     d.ctrl[:] = np.asarray(state.pipeline_state.ctrl)

@@ -335,7 +335,7 @@ def test_success_parity_along_expert_rollouts(task):
 
 @pytest.mark.parametrize("task", ["dial-turn", "stick-push"])
 def test_mjx_reset_and_step(task):
-    env = mwe.MetaWorldEnv(TASKS[task], impl="warp")
+    env = mwe.MetaWorldEnv(TASKS[task], impl="warp", batch=2)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
     state = reset(jax.random.split(jax.random.PRNGKey(3), 2))

@@ -90,3 +90,34 @@ def metaworld_cpu(task: str, steps: int, cam: CameraSpec = CameraSpec()) -> dict
         obs, *_ = env.step(np.asarray(policy(obs)))
     run = time.perf_counter() - t0
     return {"batch": 1, "steps": steps, "run_s": run, "env_steps_per_s": steps / run, "depth": source}
+
+
+def expert_success_mjx(task: str, episodes: int, batch: int, seed: int = 0) -> dict:
+    """Success of the JAX expert on the MJX env over `episodes` seeded episodes (success at any step of 200)."""
+    c = ExpertCollector(task, batch, points=0)
+    wins, done, t0 = 0, 0, time.perf_counter()
+    while done < episodes:
+        out = c.collect(seed=seed, first=done)
+        n = min(batch, episodes - done)
+        wins += int((out["success"][:n] > 0.5).any(axis=1).sum())
+        done += n
+    return {"episodes": episodes, "success": wins, "seconds": time.perf_counter() - t0}
+
+
+def expert_success_metaworld(task: str, episodes: int, seed: int = 0, steps: int = 200) -> dict:
+    """Success of metaworld's own scripted policy on its own CPU env (random resets), the reference."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE  # pylint: disable=import-outside-toplevel
+    from metaworld.policies import ENV_POLICY_MAP  # pylint: disable=import-outside-toplevel
+
+    _fix_metaworld_welds()
+    wins, t0 = 0, time.perf_counter()
+    policy = ENV_POLICY_MAP[f"{task}-v3"]()
+    for ep in range(episodes):
+        env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=seed * 100_003 + ep)
+        obs, _ = env.reset()
+        for _ in range(steps):
+            obs, _, _, _, info = env.step(np.clip(policy.get_action(obs), -1, 1))
+            if info["success"]:
+                wins += 1
+                break
+    return {"episodes": episodes, "success": wins, "seconds": time.perf_counter() - t0}

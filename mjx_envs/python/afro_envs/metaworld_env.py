@@ -183,9 +183,11 @@ def rotmat_to_quat_xyzw(r: jax.Array) -> jax.Array:
 class MetaWorldEnv(Env):
     """One MetaWorld task on MJX. Wrap with brax's VmapWrapper / EpisodeWrapper / AutoResetWrapper to batch."""
 
-    def __init__(self, task: TaskDef, impl: str = "warp", naconmax: int | None = None, njmax: int = 256,
-                 camera=None):
-        """`camera`: a pointcloud.CameraSpec to place before the model goes to the device (for rendering)."""
+    def __init__(self, task: TaskDef, impl: str = "warp", batch: int = 1, contacts_per_world: int = 64,
+                 njmax: int = 256, camera=None):
+        """`batch`: how many environments are stepped together (MJX-Warp sizes its contact buffer across all
+        worlds; C MuJoCo sees up to ~32 contacts per world on these scenes, so 64 leaves room). `camera`: a
+        pointcloud.CameraSpec to place before the model goes to the device (for rendering)."""
         self.task = task
         self.impl = impl
         self.mj_model = load_model(task)
@@ -204,8 +206,8 @@ class MetaWorldEnv(Env):
         self._ids = dict(hand=self.scene.body("hand"), right=self.scene.body("rightclaw"),
                          left=self.scene.body("leftclaw"))
         self.mjx_model = mjx.put_model(self.mj_model, impl=impl)
-        # Contacts per world: MuJoCo Playground sizes Panda pick at 24 per world; MetaWorld scenes are similar.
-        self._data0 = mjx.make_data(self.mj_model, impl=impl, naconmax=naconmax or 64, njmax=njmax)
+        self.batch = batch
+        self._data0 = mjx.make_data(self.mj_model, impl=impl, naconmax=contacts_per_world * batch, njmax=njmax)
         low = task.mocap_low if task.mocap_low is not None else task.hand_low
         high = task.mocap_high if task.mocap_high is not None else task.hand_high
         self._mocap_low, self._mocap_high = jnp.asarray(low), jnp.asarray(high)
@@ -232,7 +234,7 @@ class MetaWorldEnv(Env):
         mocap_pos = self._mocap_pos0 if r.mocap_pos is None else r.mocap_pos
         d = self._data0.replace(
             qpos=r.qpos.astype(jnp.float32),
-            qvel=jnp.zeros_like(self._qvel0),
+            qvel=self._qvel0,  # the hand reset's (small) arm velocities, as metaworld keeps them
             mocap_pos=mocap_pos,
             mocap_quat=self._mocap_quat0,
             ctrl=self._ctrl0,

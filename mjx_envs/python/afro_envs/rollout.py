@@ -27,7 +27,7 @@ class ExpertCollector:
 
     def __init__(self, task: str, batch: int, points: int = 512, impl: str = "warp", steps: int | None = None):
         self.camera = CameraSpec(points=points) if points > 0 else None
-        self.env = MetaWorldEnv(tasks.get(task), impl=impl, camera=self.camera)
+        self.env = MetaWorldEnv(tasks.get(task), impl=impl, batch=batch, camera=self.camera)
         self.batch = batch
         self.steps = steps or self.env.task.max_steps
         self.dt = float(self.env.mj_model.opt.timestep) * FRAME_SKIP
