@@ -42,6 +42,44 @@ fn write_atomic(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))
 }
 
+/// The report so far (rewritten after every task, so a long run keeps what it finished).
+fn write_report(a: &Args, device: &str, rows: &[Row]) -> anyhow::Result<String> {
+    let mut md = format!(
+        "# Scripted-expert fidelity\n\n{} episodes per task and backend, seed {}, device {device}. MJX: this \
+         project's environment (impl 'warp') and JAX expert; metaworld: its CPU env and its own policy. \
+         Success = success at any of 200 steps.\n\n| task | difficulty | mjx-warp | metaworld CPU | mjx s | \
+         metaworld s |\n|---|---|---|---|---|---|\n",
+        a.episodes, a.seed
+    );
+    let mut csv =
+        String::from("task,difficulty,episodes,mjx_success,metaworld_success,mjx_seconds,metaworld_seconds\n");
+    for r in rows {
+        let pct = |n: usize| 100.0 * n as f64 / a.episodes as f64;
+        writeln!(
+            md,
+            "| {} | {:?} | {:.0}% ({}/{}) | {:.0}% ({}/{}) | {:.0} | {:.0} |",
+            r.task,
+            r.difficulty,
+            pct(r.mjx.0),
+            r.mjx.0,
+            a.episodes,
+            pct(r.metaworld.0),
+            r.metaworld.0,
+            a.episodes,
+            r.mjx.1,
+            r.metaworld.1
+        )?;
+        writeln!(
+            csv,
+            "{},{:?},{},{},{},{:.1},{:.1}",
+            r.task, r.difficulty, a.episodes, r.mjx.0, r.metaworld.0, r.mjx.1, r.metaworld.1
+        )?;
+    }
+    write_atomic(&a.out.join("fidelity.md"), &md)?;
+    write_atomic(&a.out.join("fidelity.csv"), &csv)?;
+    Ok(md)
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
     let tasks: Vec<&'static afro_envs::Task> = if a.tasks == ["all"] {
         afro_envs::TASKS.iter().collect()
@@ -69,40 +107,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .cast_into::<PyDict>()
                 .map_err(PyErr::from)?;
             rows.push(Row { task: t.name, difficulty: t.difficulty, mjx: result(&mjx)?, metaworld: result(&mw)? });
+            write_report(&a, &device, &rows)?;
         }
-        let mut md = format!(
-            "# Scripted-expert fidelity\n\n{} episodes per task and backend, seed {}, device {device}. MJX: this \
-             project's environment (impl 'warp') and JAX expert; metaworld: its CPU env and its own policy. \
-             Success = success at any of 200 steps.\n\n| task | difficulty | mjx-warp | metaworld CPU | mjx s | \
-             metaworld s |\n|---|---|---|---|---|---|\n",
-            a.episodes, a.seed
-        );
-        let mut csv =
-            String::from("task,difficulty,episodes,mjx_success,metaworld_success,mjx_seconds,metaworld_seconds\n");
-        for r in &rows {
-            let pct = |n: usize| 100.0 * n as f64 / a.episodes as f64;
-            writeln!(
-                md,
-                "| {} | {:?} | {:.0}% ({}/{}) | {:.0}% ({}/{}) | {:.0} | {:.0} |",
-                r.task,
-                r.difficulty,
-                pct(r.mjx.0),
-                r.mjx.0,
-                a.episodes,
-                pct(r.metaworld.0),
-                r.metaworld.0,
-                a.episodes,
-                r.mjx.1,
-                r.metaworld.1
-            )?;
-            writeln!(
-                csv,
-                "{},{:?},{},{},{},{:.1},{:.1}",
-                r.task, r.difficulty, a.episodes, r.mjx.0, r.metaworld.0, r.mjx.1, r.metaworld.1
-            )?;
-        }
-        write_atomic(&a.out.join("fidelity.md"), &md)?;
-        write_atomic(&a.out.join("fidelity.csv"), &csv)?;
+        let md = write_report(&a, &device, &rows)?;
         print!("{md}");
         println!("\nreport: {}", a.out.join("fidelity.md").display());
         Ok(())
