@@ -11,6 +11,7 @@ const SOURCES: &[(&str, &str)] = &[
     ("afro_envs/__init__.py", include_str!("../python/afro_envs/__init__.py")),
     ("afro_envs/bench.py", include_str!("../python/afro_envs/bench.py")),
     ("afro_envs/experts.py", include_str!("../python/afro_envs/experts.py")),
+    ("afro_envs/metaworld_compat.py", include_str!("../python/afro_envs/metaworld_compat.py")),
     ("afro_envs/metaworld_env.py", include_str!("../python/afro_envs/metaworld_env.py")),
     ("afro_envs/pointcloud.py", include_str!("../python/afro_envs/pointcloud.py")),
     ("afro_envs/rollout.py", include_str!("../python/afro_envs/rollout.py")),

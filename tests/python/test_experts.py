@@ -41,29 +41,15 @@ ATOL = 1e-5
 # ----------------------------------------------------------------------------------------------------
 
 
-def _weld_fix(self) -> None:
-    """metaworld's mocap weld reset, writing only the 11 entries it knows into mujoco 3.17's 12-entry rows."""
-    import mujoco
-
-    model = self.model
-    if model.nmocap > 0 and model.eq_data is not None:
-        for i in range(model.eq_data.shape[0]):
-            if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                model.eq_data[i, :11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]
-
-
 @pytest.fixture(scope="module", autouse=True)
 def _patched_metaworld():
+    from afro_envs.metaworld_compat import patched_metaworld
+
     try:
-        from metaworld.sawyer_xyz_env import SawyerMocapBase
-    except Exception as e:  # pragma: no cover - environment problem
-        pytest.fail(f"cannot import metaworld.sawyer_xyz_env: {e!r}")
-    if not hasattr(SawyerMocapBase, "reset_mocap_welds"):
-        pytest.fail("metaworld.sawyer_xyz_env.SawyerMocapBase has no reset_mocap_welds to patch "
-                    "(not metaworld 3.1.1?)")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(SawyerMocapBase, "reset_mocap_welds", _weld_fix)
-        yield
+        with patched_metaworld():
+            yield
+    except ImportError as e:  # pragma: no cover - environment problem
+        pytest.fail(f"cannot import metaworld: {e!r}")
 
 
 def make_env(task: str, seed: int):

@@ -63,21 +63,11 @@ OBS_ATOL = 1e-4
 # ----------------------------------------------------------------------------------------------------
 
 
-def _weld_fix(self) -> None:
-    """metaworld's mocap weld reset, writing only the 11 entries it knows into mujoco 3.17's 12-entry rows."""
-    model = self.model
-    if model.nmocap > 0 and model.eq_data is not None:
-        for i in range(model.eq_data.shape[0]):
-            if model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                model.eq_data[i, :11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]
-
-
 @pytest.fixture(scope="module", autouse=True)
 def _patched_metaworld():
-    from metaworld.sawyer_xyz_env import SawyerMocapBase
+    from afro_envs.metaworld_compat import patched_metaworld
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(SawyerMocapBase, "reset_mocap_welds", _weld_fix)
+    with patched_metaworld():
         yield
 
 

@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 
 from . import experts
+from .metaworld_compat import patch_metaworld
 from .pointcloud import CameraSpec, pixel_rays, place_camera
 from .rollout import ExpertCollector
 
@@ -26,19 +27,6 @@ def mjx_rollout(task: str, batch: int, steps: int, points: int) -> dict:
     run = time.perf_counter() - t0
     return {"batch": batch, "steps": steps, "build_s": build, "compile_s": max(first - run, 0.0), "run_s": run,
             "env_steps_per_s": batch * steps / run}
-
-
-def _fix_metaworld_welds():
-    """metaworld 3.1.1 writes 11 weld values into mujoco 3.17's 12-entry eq_data rows; write the first 11."""
-    from metaworld.sawyer_xyz_env import SawyerMocapBase  # pylint: disable=import-outside-toplevel
-
-    def reset_mocap_welds(self):
-        m = self.model
-        for i in range(m.neq):
-            if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                m.eq_data[i, :11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]
-
-    SawyerMocapBase.reset_mocap_welds = reset_mocap_welds
 
 
 class _RayDepth:
@@ -62,7 +50,7 @@ class _RayDepth:
 def metaworld_cpu(task: str, steps: int, cam: CameraSpec = CameraSpec()) -> dict:
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE  # pylint: disable=import-outside-toplevel
 
-    _fix_metaworld_welds()
+    patch_metaworld()
     env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-v3-goal-observable"](seed=0)
     env._freeze_rand_vec = False  # pylint: disable=protected-access
     obs, _ = env.reset()
@@ -109,7 +97,7 @@ def expert_success_metaworld(task: str, episodes: int, seed: int = 0, steps: int
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE  # pylint: disable=import-outside-toplevel
     from metaworld.policies import ENV_POLICY_MAP  # pylint: disable=import-outside-toplevel
 
-    _fix_metaworld_welds()
+    patch_metaworld()
     wins, t0 = 0, time.perf_counter()
     policy = ENV_POLICY_MAP[f"{task}-v3"]()
     for ep in range(episodes):

@@ -27,6 +27,8 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from .metaworld_compat import set_mocap_welds
+
 ACTION_SCALE = 0.01
 FRAME_SKIP = 5
 HAND_RESET_STEPS = 50
@@ -143,11 +145,7 @@ def load_model(task: TaskDef) -> mujoco.MjModel:
                         reftype=mujoco.mjtObj.mjOBJ_GEOM, refname=geom2,
                         intprm=[1 << int(mujoco.mjtConDataField.mjCONDATA_FORCE), reduce_maxforce, 1])
     m = spec.compile()
-    # metaworld's reset_mocap_welds: weld data (anchor 0, relpose pos 0, quat (-1, 0, 0, 0), torquescale 5) on
-    # the first 11 entries (mujoco 3.17 has 12 per constraint).
-    for i in range(m.neq):
-        if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-            m.eq_data[i, :11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0]
+    set_mocap_welds(m)  # metaworld's weld data (see metaworld_compat)
     return m
 
 
