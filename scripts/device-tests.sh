@@ -12,7 +12,12 @@ export PYTHONPATH=/tmp/afro-py AFRO_HOME=/tmp/afro-home
 {
   nvidia-smi --query-gpu=name,memory.total --format=csv
   if [[ $what == all || $what == tests ]]; then
-    JAX_DEFAULT_MATMUL_PRECISION=highest python3 -m pytest tests/python -q -p no:cacheprovider 2>&1 | tail -15
+    # The device has no mujoco/metaworld/mcap: the environment and dataset tests run on the CPU host instead.
+    skip=()
+    python3 -c "import mujoco, metaworld, mcap" 2>/dev/null || for t in envs parity tasks experts mcap_format; do
+      skip+=(--ignore="tests/python/test_$t.py")
+    done
+    JAX_DEFAULT_MATMUL_PRECISION=highest python3 -m pytest tests/python -q -p no:cacheprovider "${skip[@]}" 2>&1 | tail -15
     python3 -m afro bench models
   fi
   if [[ $what == all || $what == bench ]]; then
