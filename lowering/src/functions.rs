@@ -255,7 +255,7 @@ impl EmaFn {
     }
 }
 
-fn jit<'py>(
+pub(crate) fn jit<'py>(
     py: Python<'py>,
     f: impl IntoPyObject<'py>,
     kw: Option<&Bound<'py, PyDict>>,

@@ -76,5 +76,5 @@ pub fn teacher_ema(py: Python<'_>, student: &str, teacher: &str) -> PyResult<Py<
     let f = TeacherEmaFn { student: student.to_string(), teacher: teacher.to_string() };
     let kw = PyDict::new(py);
     kw.set_item("donate_argnums", (0,))?;
-    Ok(py.import("jax")?.getattr("jit")?.call((f,), Some(&kw))?.unbind())
+    Ok(crate::functions::jit(py, f, Some(&kw))?.unbind())
 }

@@ -148,7 +148,9 @@ fn transformer_layer(b: &mut ModelBuilder, set: &PointSet, x: &Tensor, k: usize,
     let c = x.last_dim().size.known().unwrap_or(0);
     let l = lead(x);
     let npts = x.ty.dims[l.len()].clone();
-    let pos_q = rename_points(b, &set.pos, "q")?;
+    // The same points as queries: their own dimension name, so query and neighbour axes stay apart.
+    let qd = Dim { name: "q".to_string(), size: npts.size.clone() };
+    let pos_q = rename_points(b, &set.pos, &qd.name)?;
     let idx = knn(b, &pos_q, &set.pos, k)?;
     b.scoped("transformer", |b| {
         let q = b.linear("linear_q", x, Dim::new("feat", c), LinearInit::Torch, true)?;
@@ -163,10 +165,7 @@ fn transformer_layer(b: &mut ModelBuilder, set: &PointSet, x: &Tensor, k: usize,
         })?;
         let kg = group(b, &kk, &idx)?;
         let vg = group(b, &v, &idx)?;
-        let q = b.reshape(
-            &q,
-            with_lead(&l, &[Dim::new("q", npts.size.known().unwrap_or(0)), Dim::new("one", 1), Dim::new("feat", c)]),
-        )?;
+        let q = b.reshape(&q, with_lead(&l, &[qd.clone(), Dim::new("one", 1), Dim::new("feat", c)]))?;
         let w = b.sub(&kg, &q)?;
         let w = b.add(&w, &delta)?;
         let w = b.scoped("linear_w", |b| {
@@ -189,8 +188,7 @@ fn transformer_layer(b: &mut ModelBuilder, set: &PointSet, x: &Tensor, k: usize,
         let w = b.reshape(&w, grouped_dims(vec![Dim::new("one", 1), Dim::new("w", c / share)]))?;
         let y = b.mul(&val, &w)?;
         let y = b.sum(&y, &["nbr"])?;
-        let y = b.reshape(&y, with_lead(&l, &[Dim::new("q", npts.size.known().unwrap_or(0)), Dim::new("feat", c)]))?;
-        rename_points(b, &y, &npts.name)
+        b.reshape(&y, with_lead(&l, &[npts.clone(), Dim::new("feat", c)]))
     })
 }
 

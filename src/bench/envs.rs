@@ -1,7 +1,7 @@
 //! `afro bench envs`: env-steps/s of batched MJX expert rollouts with point clouds against batch size, with
 //! metaworld's own CPU env producing a depth image per step as the baseline (same process).
 
-use crate::cmd::with_python;
+use crate::cmd::{device_kind, py_error, with_python};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -28,12 +28,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let task = afro_envs::registry::find(&a.task)?;
     anyhow::ensure!(a.steps > 0 && a.batches.iter().all(|&b| b > 0), "--steps and every batch size must be positive");
     with_python(|py| {
-        let bench = afro_envs::python::import(py, "bench")
-            .map_err(|e| anyhow::anyhow!(afro_lowering::error::describe(py, &e)))?;
-        let jax = py.import("jax")?;
-        let kind: String = jax.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()?;
+        let describe = py_error(py);
+        let bench = afro_envs::python::import(py, "bench").map_err(describe)?;
+        let kind = device_kind(py)?;
         println!("afro bench envs: {} on {kind}, {} steps per rollout, {} points", task.name, a.steps, a.points);
-        let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
         let base = bench
             .call_method1("metaworld_cpu", (task.name, a.steps))
             .map_err(describe)?

@@ -91,7 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let policy = policy_objective(&PolicyConfig { points: a.points, encoder, ..PolicyConfig::default() })?;
     with_python(|py| {
         let jax = py.import("jax")?;
-        let kind: String = jax.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()?;
+        let kind = crate::cmd::device_kind(py)?;
         let backend: String = jax.call_method0("default_backend")?.extract()?;
         println!("afro bench models on {backend} ({kind}), compute {:?}, encoder {:?}", a.compute.compute, a.encoder);
         let pairs = a.windows * a.pairs;

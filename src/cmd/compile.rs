@@ -94,9 +94,7 @@ fn write(out: &Option<PathBuf>, data: &[u8]) -> anyhow::Result<()> {
             Ok(())
         }
         Some(p) => {
-            let tmp = p.with_extension("partial");
-            std::fs::write(&tmp, data).with_context(|| format!("cannot write {}", tmp.display()))?;
-            std::fs::rename(&tmp, p).with_context(|| format!("cannot move {} to {}", tmp.display(), p.display()))?;
+            crate::cmd::write_atomic(p, data)?;
             eprintln!("wrote {}", p.display());
             Ok(())
         }

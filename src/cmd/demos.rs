@@ -2,7 +2,7 @@
 //! dataset per task. An episode is kept when it succeeded and success held on at least `--min-success-steps`
 //! steps (the reference filter); rejected episodes are replaced by the next candidates and the tries recorded.
 
-use crate::cmd::with_python;
+use crate::cmd::{py_error, with_python};
 use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo, Step};
 use afro_envs::registry;
 use afro_envs::rollout::{ExpertCollector, RolloutBatch};
@@ -59,7 +59,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     with_python(|py| {
         let started = std::time::Instant::now();
         let collector = ExpertCollector::new(py, task.name, a.batch, a.points, a.steps)
-            .map_err(|e| anyhow::anyhow!(afro_lowering::error::describe(py, &e)))
+            .map_err(py_error(py))
             .with_context(|| format!("building the MJX environment of `{}`", task.name))?;
         let mut info =
             DatasetInfo::new(task.name, a.seed, format!("afro demos {}", env!("CARGO_PKG_VERSION")), collector.dt);
@@ -90,9 +90,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 a.min_success_steps,
                 task.name
             );
-            let batch = collector
-                .collect(py, a.seed, candidates)
-                .map_err(|e| anyhow::anyhow!(afro_lowering::error::describe(py, &e)))?;
+            let batch = collector.collect(py, a.seed, candidates).map_err(py_error(py))?;
             for ep in 0..batch.episodes {
                 let index = candidates + ep;
                 tries_since += 1;

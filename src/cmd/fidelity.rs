@@ -1,7 +1,7 @@
 //! `afro fidelity`: scripted-expert success per task on the MJX environments next to metaworld's own CPU env
 //! with its own policy, as a markdown and CSV report (`<out>/fidelity.md`, `<out>/fidelity.csv`).
 
-use crate::cmd::with_python;
+use crate::cmd::{device_kind, py_error, with_python, write_atomic};
 use anyhow::Context;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -33,13 +33,6 @@ struct Row {
 
 fn result(d: &Bound<'_, PyDict>) -> PyResult<(usize, f64)> {
     Ok((d.get_item("success")?.expect("success").extract()?, d.get_item("seconds")?.expect("seconds").extract()?))
-}
-
-/// Writes `text` to `path` through a temporary file and a rename.
-fn write_atomic(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming onto {}", path.display()))
 }
 
 /// The report so far (rewritten after every task, so a long run keeps what it finished).
@@ -75,8 +68,8 @@ fn write_report(a: &Args, device: &str, rows: &[Row]) -> anyhow::Result<String> 
             r.task, r.difficulty, a.episodes, r.mjx.0, r.metaworld.0, r.mjx.1, r.metaworld.1
         )?;
     }
-    write_atomic(&a.out.join("fidelity.md"), &md)?;
-    write_atomic(&a.out.join("fidelity.csv"), &csv)?;
+    write_atomic(&a.out.join("fidelity.md"), md.as_bytes())?;
+    write_atomic(&a.out.join("fidelity.csv"), csv.as_bytes())?;
     Ok(md)
 }
 
@@ -89,10 +82,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "--episodes and --batch must be at least 1");
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     with_python(|py| {
-        let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+        let describe = py_error(py);
         let bench = afro_envs::python::import(py, "bench").map_err(describe)?;
-        let device: String =
-            py.import("jax")?.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()?;
+        let device = device_kind(py)?;
         let mut rows = vec![];
         for t in tasks {
             eprintln!("fidelity: {} ({} episodes per backend)", t.name, a.episodes);

@@ -38,3 +38,22 @@ pub fn with_python<T>(f: impl FnOnce(pyo3::Python<'_>) -> anyhow::Result<T>) -> 
     afro_lowering::pyenv::start_python()?;
     pyo3::Python::attach(f)
 }
+
+/// Turns a Python exception into an error carrying its message and traceback summary.
+pub fn py_error(py: pyo3::Python<'_>) -> impl Fn(pyo3::PyErr) -> anyhow::Error + Copy + '_ {
+    move |e| anyhow::anyhow!(afro_lowering::error::describe(py, &e))
+}
+
+/// What JAX calls its first device (for benchmark and report headers).
+pub fn device_kind(py: pyo3::Python<'_>) -> pyo3::PyResult<String> {
+    use pyo3::types::PyAnyMethods;
+    py.import("jax")?.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()
+}
+
+/// Writes `data` to `path` through a sibling temporary file and a rename, so `path` is whole or absent.
+pub fn write_atomic(path: &std::path::Path, data: &[u8]) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, data).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
+}

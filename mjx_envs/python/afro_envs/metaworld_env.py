@@ -279,12 +279,6 @@ class MetaWorldEnv(Env):
     def _obs(self, current: jax.Array, prev: jax.Array, goal: jax.Array) -> jax.Array:
         return jnp.concatenate([current, prev, jnp.clip(goal, self._goal_low, self._goal_high)])
 
-    # -- helpers for tasks and tests -------------------------------------------------------------------------
-
-    def tcp_center(self, d) -> jax.Array:
-        s = self.scene
-        return 0.5 * (d.site_xpos[s.site("rightEndEffector")] + d.site_xpos[s.site("leftEndEffector")])
-
 
 def uniform(key: jax.Array, low, high) -> jax.Array:
     low, high = jnp.asarray(low, jnp.float32), jnp.asarray(high, jnp.float32)

@@ -76,10 +76,18 @@ def pixel_rays(cam: CameraSpec, fovy: float) -> np.ndarray:
     return np.stack([xx.ravel(), yy.ravel(), -np.ones(xx.size)], axis=-1)
 
 
+def camera_points(depth: jax.Array, rays: jax.Array) -> jax.Array:
+    """Camera-frame points [P, 3] from planar depth [P] (0 = miss) along camera rays [P, 3]."""
+    return rays * depth[:, None]
+
+
+def to_world(local: jax.Array, cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
+    return cam_xpos + local @ cam_xmat.reshape(3, 3).T
+
+
 def back_project(depth: jax.Array, rays: jax.Array, cam_xpos: jax.Array, cam_xmat: jax.Array) -> jax.Array:
     """World points [P, 3] from planar depth [P] (0 = miss) along camera rays [P, 3]."""
-    local = rays * depth[:, None]
-    return cam_xpos + local @ cam_xmat.reshape(3, 3).T
+    return to_world(camera_points(depth, rays), cam_xpos, cam_xmat)
 
 
 def farthest_point_sample(points: jax.Array, valid: jax.Array, k: int) -> jax.Array:
@@ -153,8 +161,9 @@ class PointCloudRenderer:
         lo, hi = jnp.asarray(self.cam.crop_min), jnp.asarray(self.cam.crop_max)
 
         def one(dep, xpos, xmat):
-            pts = back_project(dep, self.rays, xpos, xmat)
-            ref = (self.rays * dep[:, None]) @ rot.T  # camera frame, then the reference rotation
+            local = camera_points(dep, self.rays)
+            pts = to_world(local, xpos, xmat)
+            ref = local @ rot.T  # the crop is in the camera frame turned by the reference rotation
             valid = (dep > self.near) & (dep < self.far) & jnp.all((ref >= lo) & (ref <= hi), axis=-1)
             idx = farthest_point_sample(pts, valid, self.cam.points)
             return pts[idx]
