@@ -39,6 +39,17 @@ pub enum Command {
     /// Episode dataset files (MCAP): inspect them.
     #[command(subcommand)]
     Data(cmd::data::DataCommand),
+    /// The whole chain for every task x method x seed of a config: demos, pretraining, policy with its
+    /// evaluations, then the report. Resumes after a kill.
+    Run(cmd::pipeline::ConfigArgs),
+    /// AFRO pretraining of one task and seed of a config (resumes from its checkpoint).
+    Pretrain(cmd::pipeline::StageArgs),
+    /// Policy training with periodic MJX evaluation for one task, method and seed of a config.
+    TrainPolicy(cmd::pipeline::StageArgs),
+    /// Evaluate a policy checkpoint on batched MJX episodes.
+    Eval(cmd::pipeline::EvalArgs),
+    /// Tables (markdown, CSV), plots, t-SNE and linear probes from run directories.
+    Report(afro_report::cli::Args),
 }
 
 /// Parses `argv` (program name first) and runs the command; returns the process exit code.
@@ -66,6 +77,11 @@ pub fn run(argv: Vec<String>) -> i32 {
         Command::Demos(a) => cmd::demos::run(a),
         Command::Fidelity(a) => cmd::fidelity::run(a),
         Command::Data(d) => cmd::data::run(d),
+        Command::Run(a) => cmd::pipeline::run(a),
+        Command::Pretrain(a) => cmd::pipeline::pretrain(a),
+        Command::TrainPolicy(a) => cmd::pipeline::train_policy(a),
+        Command::Eval(a) => cmd::pipeline::eval(a),
+        Command::Report(a) => afro_report::cli::run(a),
     };
     match result {
         Ok(()) => 0,

@@ -10,6 +10,7 @@ use std::path::PathBuf;
 const SOURCES: &[(&str, &str)] = &[
     ("afro_envs/__init__.py", include_str!("../python/afro_envs/__init__.py")),
     ("afro_envs/bench.py", include_str!("../python/afro_envs/bench.py")),
+    ("afro_envs/evaluate.py", include_str!("../python/afro_envs/evaluate.py")),
     ("afro_envs/experts.py", include_str!("../python/afro_envs/experts.py")),
     ("afro_envs/metaworld_compat.py", include_str!("../python/afro_envs/metaworld_compat.py")),
     ("afro_envs/metaworld_env.py", include_str!("../python/afro_envs/metaworld_env.py")),

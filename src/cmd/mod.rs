@@ -6,6 +6,7 @@ pub mod demos;
 pub mod doctor;
 pub mod fidelity;
 pub mod fit;
+pub mod pipeline;
 
 use afro_dsl::DType;
 use afro_lowering::LowerOptions;

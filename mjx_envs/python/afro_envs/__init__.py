@@ -1,2 +1,9 @@
 """MetaWorld (and later Adroit) tasks as MJX environments, their scripted experts and accelerator point clouds.
 Loaded by the afro core (embedded in the Rust binary, or from the wheel); Python only where MJX must run."""
+
+try:  # Warp prints a line per kernel module it loads; the CLI's progress bars say what is happening instead.
+    import warp as _warp
+
+    _warp.config.quiet = True
+except ImportError:
+    pass

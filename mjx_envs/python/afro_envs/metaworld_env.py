@@ -92,6 +92,9 @@ class Reset:
     goal: jax.Array  # [3], the observed goal (metaworld's _target_pos)
     mocap_pos: jax.Array | None = None  # all mocap bodies' positions, when the task moves a mocap-made body
     extra: dict[str, jax.Array] = dataclasses.field(default_factory=dict)  # kept in State.info (e.g. obj_init_pos)
+    # dof addresses whose velocity the reset sets to zero (metaworld's set_state after placing an object); all
+    # other velocities stay as the hand reset left them
+    zero_qvel: tuple[int, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +235,8 @@ class MetaWorldEnv(Env):
         mocap_pos = self._mocap_pos0 if r.mocap_pos is None else r.mocap_pos
         d = self._data0.replace(
             qpos=r.qpos.astype(jnp.float32),
-            qvel=self._qvel0,  # the hand reset's (small) arm velocities, as metaworld keeps them
+            # the hand reset's velocities, as metaworld keeps them, but for those the task's reset zeroes
+            qvel=self._qvel0.at[jnp.asarray(r.zero_qvel, jnp.int32)].set(0.0) if r.zero_qvel else self._qvel0,
             mocap_pos=mocap_pos,
             mocap_quat=self._mocap_quat0,
             ctrl=self._ctrl0,

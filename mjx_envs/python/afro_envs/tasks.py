@@ -72,6 +72,11 @@ def _joint_adr(s: Scene, body: str) -> int:
     return int(s.m.jnt_qposadr[s.m.body_jntadr[s.body(body)]])
 
 
+def _dof_adr(s: Scene, body: str) -> int:
+    """qvel address of a body's (first) joint."""
+    return int(s.m.jnt_dofadr[s.m.body_jntadr[s.body(body)]])
+
+
 def _sensor_adr(s: Scene, name: str) -> int:
     i = mujoco.mj_name2id(s.m, mujoco.mjtObj.mjOBJ_SENSOR, name)
     if i < 0:
@@ -353,7 +358,9 @@ BIN_PICKING = TaskDef(
 
 # -- coffee-pull --------------------------------------------------------------------------------------------
 # The mug goes to the drawn point (its free joint comes first in this scene's qpos) with the machine 22 cm behind
-# it; the goal is drawn at least 15 cm from the mug in the plane.
+# it; the goal is drawn at least 15 cm from the mug in the plane. metaworld's placement zeroes qvel[9:15]
+# literally; with the mug's free joint at dofs 0-5 those are the arm's last joints and the fingers, not the
+# mug's, so the same dofs are zeroed here (the rest keep the hand reset's velocities).
 
 _COFFEE_GOAL = ((-0.1, 0.55, -0.001), (0.1, 0.65, 0.001))
 
@@ -361,7 +368,13 @@ _COFFEE_GOAL = ((-0.1, 0.55, -0.001), (0.1, 0.65, 0.001))
 def _coffee_pull_place(s: Scene, v, qpos0, mocap0) -> Reset:
     mug = v[:3]
     mocap = _move(s, mocap0, "coffee_machine", mug + jnp.array([0.0, 0.22, 0.0]))
-    return Reset(qpos=_set_xyz(s, qpos0, "obj", mug), goal=v[3:], mocap_pos=mocap, extra={"obj_init_pos": mug})
+    return Reset(
+        qpos=_set_xyz(s, qpos0, "obj", mug),
+        goal=v[3:],
+        mocap_pos=mocap,
+        extra={"obj_init_pos": mug},
+        zero_qvel=tuple(range(9, 15)),
+    )
 
 
 COFFEE_PULL = TaskDef(
@@ -557,6 +570,11 @@ PICK_OUT_OF_HOLE = TaskDef(
 # Stick and goal drawn at least 10 cm apart; the thermos (a body on two slides) starts on its slides' (0, 0.09)
 # for pull and (0, 0) for push. Observed: the stick's body and the thermos's `insertion` site (push shifts it
 # 9 cm in y, onto the thermos's own origin); the second quaternion is zeros.
+# Velocities: the hand reset knocks the thermos (its slides end near (0.06, 0.11), moving at about (0.58, -0.25)
+# m/s). metaworld then zeroes qvel[9:15] (the stick's free joint) and qvel[16:18], meant for the slides; with the
+# stick's 7 qpos / 6 dofs ahead of them that is obj_slidey's velocity only (index 17 is past the end), so the
+# thermos starts sliding in x but not in y. Keeping obj_slidey's -0.25 m/s instead sends the thermos to its -y
+# slide limit (handle at y ~0.31, past the hand's y >= 0.35), where the stick-pull expert cannot reach it.
 
 _STICK_Z = 0.02  # metaworld's fixed starting height of the stick
 _STICK_PULL_GOAL = ((0.35, 0.45, 0.0199), (0.45, 0.55, 0.0201))
@@ -569,7 +587,9 @@ def _stick_place(s: Scene, v, qpos0, thermos_slides, goal_z) -> Reset:
     qpos = _set_xyz(s, qpos0, "stick", stick)
     qpos = qpos.at[s.qpos_adr("obj_slidex")].set(thermos_slides[0]).at[s.qpos_adr("obj_slidey")].set(thermos_slides[1])
     goal = jnp.stack([v[3], v[4], jnp.asarray(goal_z, jnp.float32)])
-    return Reset(qpos=qpos, goal=goal, extra={"stick_init_pos": stick})
+    stick_dof = _dof_adr(s, "stick")
+    zero = tuple(range(stick_dof, stick_dof + 6)) + (s.qvel_adr("obj_slidey"),)
+    return Reset(qpos=qpos, goal=goal, extra={"stick_init_pos": stick}, zero_qvel=zero)
 
 
 def _stick_pull_place(s: Scene, v, qpos0, mocap0) -> Reset:

@@ -1,0 +1,167 @@
+//! Closed-loop policy evaluation on the device (`afro_envs.evaluate`): batches of episodes, each batch one
+//! jitted call, success per episode brought back to Rust.
+
+use crate::python::import;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+/// Per-episode outcome of an evaluation, in episode order.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EvalResult {
+    /// Success at any step of the episode.
+    pub success: Vec<bool>,
+    /// The first step after which the task succeeded (0-based), -1 if never.
+    pub first_success: Vec<i64>,
+}
+
+impl EvalResult {
+    pub fn episodes(&self) -> usize {
+        self.success.len()
+    }
+
+    /// Fraction of successful episodes (0 for no episodes).
+    pub fn success_rate(&self) -> f64 {
+        if self.success.is_empty() {
+            return 0.0;
+        }
+        self.success.iter().filter(|&&s| s).count() as f64 / self.success.len() as f64
+    }
+}
+
+/// A jitted closed-loop evaluator for one task and batch size (compiled on the first call per policy function).
+///
+/// The policy is a Python callable `act_fn(params, {"point_cloud": [B, obs_steps, points, 3], "agent_pos":
+/// [B, obs_steps, 9]}, rng) -> {"action": [B, horizon, 4]}` on normalised values; see `afro_envs/evaluate.py`.
+pub struct PolicyEvaluator {
+    inner: Py<PyAny>,
+    pub batch: usize,
+    pub points: usize,
+    pub obs_steps: usize,
+    pub horizon: usize,
+    pub action_steps: usize,
+    /// Env steps per episode (the task's cap unless given).
+    pub max_steps: usize,
+}
+
+impl PolicyEvaluator {
+    /// An evaluator running the task's episode cap.
+    pub fn new(
+        py: Python<'_>,
+        task: &str,
+        batch: usize,
+        points: usize,
+        obs_steps: usize,
+        horizon: usize,
+        action_steps: usize,
+    ) -> PyResult<Self> {
+        Self::with_max_steps(py, task, batch, points, obs_steps, horizon, action_steps, None)
+    }
+
+    /// As [`PolicyEvaluator::new`], with episodes cut at `max_steps` env steps when given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_max_steps(
+        py: Python<'_>,
+        task: &str,
+        batch: usize,
+        points: usize,
+        obs_steps: usize,
+        horizon: usize,
+        action_steps: usize,
+        max_steps: Option<usize>,
+    ) -> PyResult<Self> {
+        let m = import(py, "evaluate")?;
+        let kw = PyDict::new(py);
+        kw.set_item("points", points)?;
+        kw.set_item("obs_steps", obs_steps)?;
+        kw.set_item("horizon", horizon)?;
+        kw.set_item("action_steps", action_steps)?;
+        kw.set_item("max_steps", max_steps)?;
+        let inner = m.getattr("PolicyEvaluator")?.call((task, batch), Some(&kw))?;
+        let max_steps: usize = inner.getattr("max_steps")?.extract()?;
+        Ok(PolicyEvaluator { inner: inner.unbind(), batch, points, obs_steps, horizon, action_steps, max_steps })
+    }
+
+    /// Episodes `0 .. episodes` of `seed` under the policy, `batch` at a time (a final partial batch runs a full
+    /// batch and keeps its first episodes). `norm`: a dict {"point_cloud", "agent_pos", "action"} of
+    /// (scale, offset) or None, normalised = x * scale + offset.
+    pub fn evaluate(
+        &self,
+        py: Python<'_>,
+        act_fn: &Bound<'_, PyAny>,
+        params: &Bound<'_, PyAny>,
+        norm: &Bound<'_, PyAny>,
+        seed: u64,
+        episodes: usize,
+    ) -> PyResult<EvalResult> {
+        let mut out = EvalResult::default();
+        let inner = self.inner.bind(py);
+        let mut first = 0;
+        while first < episodes {
+            let d = inner.call_method1("evaluate", (act_fn, params, norm, seed, first))?.cast_into::<PyDict>()?;
+            let keep = self.batch.min(episodes - first);
+            let success: Vec<bool> = item(&d, "success")?.call_method0("tolist")?.extract()?;
+            let first_success: Vec<i64> = item(&d, "first_success")?.call_method0("tolist")?.extract()?;
+            if success.len() < keep || first_success.len() < keep {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "evaluate returned {} episodes, expected {}",
+                    success.len(),
+                    self.batch
+                )));
+            }
+            out.success.extend_from_slice(&success[..keep]);
+            out.first_success.extend_from_slice(&first_success[..keep]);
+            first += self.batch;
+        }
+        Ok(out)
+    }
+}
+
+fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
+    d.get_item(key)?.ok_or_else(|| pyo3::exceptions::PyKeyError::new_err(format!("evaluate returned no `{key}`")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::EvalResult;
+
+    #[test]
+    fn success_rate_counts_successful_episodes() {
+        let r = EvalResult { success: vec![true, false, true, true], first_success: vec![3, -1, 0, 199] };
+        assert_eq!(r.episodes(), 4);
+        assert!((r.success_rate() - 0.75).abs() < 1e-12);
+        assert_eq!(EvalResult::default().success_rate(), 0.0);
+    }
+
+    /// End to end through the embedded interpreter: 3 episodes in batches of 2 (the second batch cut to one).
+    /// Needs the project's venv with mujoco and metaworld, and compiles the MJX env (minutes on CPU): run with
+    /// `--ignored`. This crate's test binary has no libpython rpath (the `afro` binary's build.rs sets one), so
+    /// point the loader at PyO3's libpython: `LD_LIBRARY_PATH=$(python3.11 -c 'import sysconfig;
+    /// print(sysconfig.get_config_var("LIBDIR"))') cargo test -p afro-envs --lib -- --ignored`.
+    #[test]
+    #[ignore]
+    fn evaluates_a_partial_final_batch() {
+        use super::PolicyEvaluator;
+        use pyo3::prelude::*;
+        afro_lowering::pyenv::start_python().expect("python");
+        Python::attach(|py| -> PyResult<()> {
+            let policy = pyo3::types::PyModule::from_code(
+                py,
+                c"import jax.numpy as jnp\ndef act(params, obs, rng):\n    b = obs['agent_pos'].shape[0]\n    return {'action': jnp.broadcast_to(params, (b, 16, 4))}\n",
+                c"policy.py",
+                c"policy",
+            )?;
+            let ev = PolicyEvaluator::with_max_steps(py, "dial-turn", 2, 64, 2, 16, 8, Some(10))?;
+            assert_eq!(ev.max_steps, 10);
+            let params = py.import("numpy")?.call_method1("zeros", (4,))?;
+            let r = ev.evaluate(py, &policy.getattr("act")?, &params, &py.None().into_bound(py), 0, 3)?;
+            assert_eq!(r.episodes(), 3);
+            assert_eq!(r.first_success.len(), 3);
+            for (s, f) in r.success.iter().zip(&r.first_success) {
+                assert_eq!(*s, *f >= 0);
+                assert!(*f < 10);
+            }
+            Ok(())
+        })
+        .unwrap_or_else(|e| Python::attach(|py| panic!("{}", afro_lowering::error::describe(py, &e))));
+    }
+}

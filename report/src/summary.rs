@@ -1,0 +1,130 @@
+//! `summary.json`: which task, difficulty, method and seed a run is, and its stages' wall times.
+
+use crate::error::{ReportError, Result};
+use serde_json::Value;
+use std::path::Path;
+
+/// The paper's column groups: four MetaWorld difficulties, then Adroit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Difficulty {
+    Easy,
+    Medium,
+    Hard,
+    VeryHard,
+    Adroit,
+}
+
+impl Difficulty {
+    pub const ALL: [Difficulty; 5] =
+        [Difficulty::Easy, Difficulty::Medium, Difficulty::Hard, Difficulty::VeryHard, Difficulty::Adroit];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Difficulty::Easy => "Easy",
+            Difficulty::Medium => "Medium",
+            Difficulty::Hard => "Hard",
+            Difficulty::VeryHard => "Very hard",
+            Difficulty::Adroit => "Adroit",
+        }
+    }
+
+    pub fn is_metaworld(self) -> bool {
+        self != Difficulty::Adroit
+    }
+
+    /// Accepts the spellings the pipeline may write: "Easy", "very_hard" (afro-envs' serde form), "Very hard",
+    /// "VeryHard", "very-hard", in any case.
+    pub fn parse(s: &str) -> Option<Difficulty> {
+        let key: String = s.chars().filter(|c| c.is_alphanumeric()).collect::<String>().to_lowercase();
+        Difficulty::ALL.into_iter().find(|d| d.label().replace(' ', "").to_lowercase() == key)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Summary {
+    pub task: String,
+    pub difficulty: Difficulty,
+    pub method: String,
+    pub seed: u64,
+    /// Stage name and seconds, in the pipeline's order (see `stage_order`).
+    pub stages: Vec<(String, f64)>,
+}
+
+/// Known pipeline stages first, in the order they run; others after them, alphabetically.
+pub fn stage_order(name: &str) -> (usize, &str) {
+    const KNOWN: [&str; 5] = ["demos", "pretrain", "features", "policy", "eval"];
+    (KNOWN.iter().position(|k| *k == name).unwrap_or(KNOWN.len()), name)
+}
+
+pub fn read(path: &Path) -> Result<Summary> {
+    let text = std::fs::read_to_string(path).map_err(|e| ReportError::io(path, e))?;
+    let value: Value =
+        serde_json::from_str(&text).map_err(|source| ReportError::BadJson { path: path.to_path_buf(), source })?;
+    parse(path, &value)
+}
+
+fn parse(path: &Path, value: &Value) -> Result<Summary> {
+    let bad = |msg: String| ReportError::bad_file(path, msg);
+    let obj = value.as_object().ok_or_else(|| bad("expected a JSON object".into()))?;
+    let text = |key: &str| -> Result<String> {
+        match obj.get(key) {
+            Some(Value::String(s)) if !s.is_empty() => Ok(s.clone()),
+            Some(v) => Err(bad(format!("`{key}` must be a non-empty string, found `{v}`"))),
+            None => Err(bad(format!("missing `{key}`"))),
+        }
+    };
+    let task = text("task")?;
+    let method = text("method")?;
+    let difficulty_text = text("difficulty")?;
+    let difficulty = Difficulty::parse(&difficulty_text).ok_or_else(|| {
+        let known: Vec<_> = Difficulty::ALL.iter().map(|d| d.label()).collect();
+        bad(format!("unknown difficulty `{difficulty_text}` (one of: {})", known.join(", ")))
+    })?;
+    let seed = match obj.get("seed") {
+        Some(v) => v.as_u64().ok_or_else(|| bad(format!("`seed` must be a non-negative integer, found `{v}`")))?,
+        None => return Err(bad("missing `seed`".into())),
+    };
+    let mut stages = Vec::new();
+    match obj.get("stages") {
+        None | Some(Value::Null) => {}
+        Some(Value::Object(m)) => {
+            for (name, v) in m {
+                let secs = v.as_f64().ok_or_else(|| bad(format!("stage `{name}` must be seconds, found `{v}`")))?;
+                stages.push((name.clone(), secs));
+            }
+        }
+        Some(v) => return Err(bad(format!("`stages` must be an object of seconds, found `{v}`"))),
+    }
+    stages.sort_by(|a, b| stage_order(&a.0).cmp(&stage_order(&b.0)));
+    Ok(Summary { task, difficulty, method, seed, stages })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn difficulty_spellings() {
+        for s in ["Very hard", "very_hard", "VeryHard", "very-hard"] {
+            assert_eq!(Difficulty::parse(s), Some(Difficulty::VeryHard), "{s}");
+        }
+        assert_eq!(Difficulty::parse("easy"), Some(Difficulty::Easy));
+        assert_eq!(Difficulty::parse("adroit"), Some(Difficulty::Adroit));
+        assert_eq!(Difficulty::parse("extreme"), None);
+    }
+
+    #[test]
+    fn summary_fields_and_stage_order() {
+        let v: Value = serde_json::from_str(
+            r#"{"task": "push", "difficulty": "Hard", "method": "dp3", "seed": 2,
+                "stages": {"policy": 3.0, "zz": 1.0, "demos": 2.0}}"#,
+        )
+        .unwrap();
+        let s = parse(Path::new("s.json"), &v).unwrap();
+        assert_eq!((s.task.as_str(), s.difficulty, s.method.as_str(), s.seed), ("push", Difficulty::Hard, "dp3", 2));
+        let names: Vec<_> = s.stages.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["demos", "policy", "zz"]);
+        let v: Value = serde_json::from_str(r#"{"task": "push", "difficulty": "Hard", "method": "dp3"}"#).unwrap();
+        assert_eq!(parse(Path::new("s.json"), &v).unwrap_err().to_string(), "s.json: missing `seed`");
+    }
+}

@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# On the device machine (no internet, no mujoco/mjx/warp/metaworld): install them from parts carried one call
+# at a time, then measure the MJX environments and the pipeline on the GPU.
+#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 58 MiB parts)
+#   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
+#     carry .device-p0  -> device-gpu.sh receive     (part 0 stays on the machine as an ignored path)
+#     carry .device-p1  -> device-gpu.sh receive
+#     carry .device-p2 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
+#     then device-gpu.sh bench | protocol TASK
+set -uo pipefail
+OUT=${OUT:-/tmp/afro-out}
+SITE=$PWD/.device-site
+what=${1:-}
+export PYTHONPATH=$SITE AFRO_HOME=$PWD/.device-home JAX_COMPILATION_CACHE_DIR=$PWD/.device-home/jax-cache
+mkdir -p "$OUT"
+case $what in
+  pack)
+    set -e
+    stage=${STAGE:-/tmp/afro-gpu-stage}
+    rm -rf "$stage" && mkdir -p "$stage/wheels" "$stage/site"
+    lock=python/requirements.lock
+    pins=$(grep -iE '^(mujoco|mujoco-mjx|warp-lang|brax|metaworld|gymnasium|farama-notifications|cloudpickle|trimesh|etils|jaxopt|tensorboardx|glfw|pyopengl|imageio|mcap|mcap-protobuf-support|zstandard|lz4|protobuf)==' "$lock")
+    # shellcheck disable=SC2086
+    python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+      --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+      --platform any -d "$stage/wheels" $pins
+    for w in "$stage"/wheels/*.whl; do python3 -m zipfile -e "$w" "$stage/site"; done
+    # Examples, tests and the studio web client are not needed to simulate or render.
+    rm -rf "$stage/site/warp/examples" "$stage/site/warp/tests" "$stage/site/mujoco/mjx/test_data" \
+      "$stage/site/mujoco/experimental/studio/web"
+    tar -C "$stage" -cf - site | xz -7 -T2 > "$stage/site.tar.xz"
+    split -b 58M -d "$stage/site.tar.xz" "$stage/xzpart"
+    for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i" && mv "$stage/xzpart0$i" ".device-p$i/"; done
+    ls -la .device-p*
+    ;;
+  receive)
+    ls -la .device-p* 2>&1
+    ;;
+  setup)
+    set -e
+    cat .device-p0/xzpart00 .device-p1/xzpart01 .device-p2/xzpart02 > /tmp/site.tar.xz
+    rm -rf "$SITE" && mkdir -p "$SITE"
+    python3 -c "import tarfile, sys; tarfile.open('/tmp/site.tar.xz').extractall(sys.argv[1], filter='fully_trusted')" /tmp/unpack
+    cp -r /tmp/unpack/site/. "$SITE/"
+    python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
+    nvidia-smi --query-gpu=name,memory.total --format=csv
+    python3 -c "import mujoco, mujoco.mjx, warp, brax, metaworld; print('mujoco', mujoco.__version__, 'warp', warp.__version__)"
+    python3 -m afro doctor 2>&1 | tail -20
+    ;;
+  bench)
+    {
+      nvidia-smi --query-gpu=name,memory.total --format=csv
+      python3 -m afro bench envs --task push --batches "${BATCHES:-1,64,512,2048,8192}" --steps 20
+    } 2>&1 | tee "$OUT/bench-envs-gpu.txt"
+    ;;
+  protocol)
+    task=${2:-dial-turn}
+    {
+      nvidia-smi --query-gpu=name,memory.total --format=csv
+      python3 -m afro run configs/paper.toml --quiet -s "tasks=[\"$task\"]" -s out=\"$PWD/.device-runs\" "${@:3}"
+    } 2>&1 | tee -a "$OUT/protocol-$task.txt"
+    # Everything but the checkpoints (the reference U-Net's are gigabytes).
+    (cd .device-runs && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
+      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' \) -exec cp --parents {} "$OUT/" \;)
+    ;;
+  *)
+    echo "usage: device-gpu.sh pack|receive|setup|bench|protocol TASK" >&2
+    exit 2
+    ;;
+esac

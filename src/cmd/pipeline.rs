@@ -1,0 +1,167 @@
+//! The pipeline commands over one run config: `afro run` (the whole sweep, then the report), and its stages
+//! one at a time: `afro pretrain`, `afro train-policy`, `afro eval`.
+
+use crate::cmd::with_python;
+use afro_training::config::RunConfig;
+use afro_training::run::TaskDemos;
+use anyhow::Context;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct ConfigArgs {
+    /// The run config (TOML); `configs/quickstart.toml` is a small one.
+    #[arg(default_value = "configs/quickstart.toml")]
+    pub config: PathBuf,
+    /// Override a config value, e.g. `-s pretrain.epochs=10 -s tasks='["push"]'`.
+    #[arg(short = 's', long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Hide the progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl ConfigArgs {
+    fn load(&self) -> anyhow::Result<RunConfig> {
+        RunConfig::load(&self.config, &self.set)
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct StageArgs {
+    #[command(flatten)]
+    pub config: ConfigArgs,
+    /// The task (default: the config's first).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// The method (default: the config's first).
+    #[arg(long)]
+    pub method: Option<String>,
+    /// The seed (default: the config's first).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+struct Selected {
+    cfg: RunConfig,
+    task: String,
+    method: String,
+    seed: u64,
+}
+
+impl StageArgs {
+    fn select(&self) -> anyhow::Result<Selected> {
+        let cfg = self.config.load()?;
+        let task = self.task.clone().unwrap_or_else(|| cfg.tasks[0].clone());
+        afro_envs::registry::find(&task)?;
+        let method = self.method.clone().unwrap_or_else(|| cfg.methods[0].clone());
+        cfg.method_config(&method)?;
+        let seed = self.seed.unwrap_or(cfg.seeds[0]);
+        Ok(Selected { cfg, task, method, seed })
+    }
+}
+
+/// Loads the task's demos, which `afro run` or `afro demos` must have written.
+fn demos_of(cfg: &RunConfig, task: &str) -> anyhow::Result<TaskDemos> {
+    let path = cfg.demos_path(task);
+    anyhow::ensure!(
+        path.exists(),
+        "no demos at {}: run `afro demos --task {task} --out {}` or `afro run` first",
+        path.display(),
+        path.parent().map(|p| p.display().to_string()).unwrap_or_default()
+    );
+    TaskDemos::load(task, path, 0.0)
+}
+
+pub fn run(a: ConfigArgs) -> anyhow::Result<()> {
+    let cfg = a.load()?;
+    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
+    afro_training::checkpoint::write_atomic(&cfg.out.join("run.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    let dirs = with_python(|py| afro_training::run::run_all(py, &cfg, a.quiet))?;
+    let report_dir = cfg.out.join("report");
+    afro_report::cli::run(report_args(&dirs, &report_dir))?;
+    println!("report: {}", report_dir.join("report.md").display());
+    Ok(())
+}
+
+/// The report's own defaults for everything but the inputs and the output directory.
+fn report_args(dirs: &[PathBuf], out: &std::path::Path) -> afro_report::cli::Args {
+    #[derive(clap::Parser)]
+    struct Report {
+        #[command(flatten)]
+        args: afro_report::cli::Args,
+    }
+    let mut argv = vec!["report".into()];
+    argv.extend(dirs.iter().map(|d| d.clone().into_os_string()));
+    argv.extend(["--out".into(), out.as_os_str().to_owned()]);
+    <Report as clap::Parser>::parse_from(argv).args
+}
+
+pub fn pretrain(a: StageArgs) -> anyhow::Result<()> {
+    let s = a.select()?;
+    let m = s.cfg.method_config(&s.method)?;
+    anyhow::ensure!(
+        m.pretrain != afro_training::config::Pretraining::None,
+        "method `{}` has no pretraining stage",
+        s.method
+    );
+    let data = demos_of(&s.cfg, &s.task)?;
+    with_python(|py| {
+        let out = afro_training::run::ensure_pretrain(py, &s.cfg, &data, m.pretrain, s.seed, a.config.quiet)?
+            .expect("pretraining method");
+        println!("pretrained encoder: {} ({:.0} s)", out.0.display(), out.1);
+        Ok(())
+    })
+}
+
+pub fn train_policy(a: StageArgs) -> anyhow::Result<()> {
+    let s = a.select()?;
+    let data = demos_of(&s.cfg, &s.task)?;
+    with_python(|py| {
+        let dir = afro_training::run::run_one(py, &s.cfg, &data, &s.method, s.seed, a.config.quiet)?;
+        println!("policy: {}", dir.display());
+        Ok(())
+    })
+}
+
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    /// A policy checkpoint (RUN_DIR/policy/best.safetensors or last.safetensors).
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub task: String,
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Environments per batch.
+    #[arg(long, default_value_t = 50)]
+    pub batch: usize,
+    /// Seed of the evaluation episodes (the pipeline's default is 1000000).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+}
+
+pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    afro_envs::registry::find(&a.task)?;
+    anyhow::ensure!(a.episodes > 0 && a.batch > 0, "--episodes and --batch must be at least 1");
+    anyhow::ensure!(a.checkpoint.exists(), "no checkpoint at {}", a.checkpoint.display());
+    with_python(|py| {
+        let t0 = std::time::Instant::now();
+        let r = afro_training::policy::evaluate_checkpoint(
+            py,
+            &a.checkpoint,
+            &a.task,
+            a.episodes,
+            a.batch.min(a.episodes),
+            a.seed,
+        )?;
+        let n = r.success.iter().filter(|s| **s).count();
+        println!(
+            "{}: {} success {:.1}% ({n}/{}) in {:.0} s",
+            a.checkpoint.display(),
+            a.task,
+            100.0 * n as f64 / r.success.len() as f64,
+            r.success.len(),
+            t0.elapsed().as_secs_f64()
+        );
+        Ok(())
+    })
+}

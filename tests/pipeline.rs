@@ -1,0 +1,258 @@
+//! The pipeline commands end to end on CPU with synthetic demos: `afro pretrain` killed with SIGKILL and
+//! resumed ends where an uninterrupted run ends, a diverging loss stops with the step and the last good
+//! checkpoint, and bad configs or inputs give one clear error.
+
+use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo, Step};
+use afro_training::checkpoint::Checkpoint;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const POINTS: usize = 32;
+
+fn afro() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_afro"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("afro-pipeline-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Demos of boxes sliding along x: point j of frame t of episode e sits at a fixed offset plus (0.02 t, 0.01 e, 0).
+fn write_demos(path: &Path, episodes: usize, frames: usize) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let mut w = DatasetWriter::create(path, DatasetInfo::new("dial-turn", 0, "test", 0.0125)).unwrap();
+    for e in 0..episodes {
+        w.begin_episode(EpisodeInfo { seed: e as u64, tries: 1, ..Default::default() }).unwrap();
+        for t in 0..frames {
+            let (ef, tf) = (e as f32, t as f32);
+            let points: Vec<[f32; 3]> = (0..POINTS)
+                .map(|j| {
+                    let j = j as f32;
+                    [0.02 * tf + 0.1 * (j * 0.7).sin(), 0.01 * ef + 0.1 * (j * 1.3).cos(), 0.05 * (j * 0.4).sin()]
+                })
+                .collect();
+            let agent_pos: Vec<f32> = (0..9).map(|k| 0.02 * tf + 0.1 * k as f32 + 0.01 * ef).collect();
+            let action = [0.5, -0.25, 0.1 * (tf * 0.3).sin(), 1.0];
+            w.write_step(&Step {
+                point_cloud: &points,
+                agent_pos: &agent_pos,
+                action: &action,
+                reward: 0.0,
+                success: false,
+            })
+            .unwrap();
+        }
+        w.end_episode().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// A config with small networks; `extra` is appended (TOML).
+fn write_config(dir: &Path, epochs: u64, extra: &str) -> PathBuf {
+    let cfg = format!(
+        "out = \"{}\"\ntasks = [\"dial-turn\"]\nmethods = [\"afro\"]\nseeds = [3]\n\
+         [pretrain]\nepochs = {epochs}\nbatch = 4\nwindow = 5\nlog_every = 1\ncheckpoint_every = 1\n\
+         [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n{extra}",
+        dir.join("out").display()
+    );
+    let path = dir.join("run.toml");
+    std::fs::write(&path, cfg).unwrap();
+    write_demos(&dir.join("out/demos/dial-turn.mcap"), 3, 20);
+    path
+}
+
+fn last_checkpoint(dir: &Path) -> PathBuf {
+    dir.join("out/dial-turn/pretrain-afro/seed3/last.safetensors")
+}
+
+fn losses(dir: &Path) -> Vec<(u64, f64)> {
+    let path = dir.join("out/dial-turn/pretrain-afro/seed3/metrics.jsonl");
+    afro_training::metrics::read(&path)
+        .unwrap()
+        .iter()
+        .map(|r| (r["step"].as_u64().unwrap(), r["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn pretrain_killed_then_resumed_equals_an_uninterrupted_run() {
+    let epochs = 4;
+    let whole = scratch("whole");
+    let cfg = write_config(&whole, epochs, "");
+    let o = afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let reference = Checkpoint::load(&last_checkpoint(&whole)).unwrap();
+    assert_eq!(reference.meta.epoch, epochs);
+    assert_eq!(reference.meta.extra["done"], "true");
+
+    // The same run, killed with SIGKILL once it has checkpointed an epoch but before it finished.
+    let killed = scratch("killed");
+    let cfg = write_config(&killed, epochs, "");
+    let mut child = afro()
+        .args(["pretrain", cfg.to_str().unwrap(), "--quiet"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let mut killed_at = None;
+    let mut ended_early = None;
+    while t0.elapsed() < Duration::from_secs(600) {
+        if let Some(status) = child.try_wait().unwrap() {
+            ended_early = Some(status);
+            break;
+        }
+        if let Ok(ck) = Checkpoint::load(&last_checkpoint(&killed)) {
+            if (1..epochs).contains(&ck.meta.epoch) {
+                // Let it get into the next epoch, past the checkpoint.
+                std::thread::sleep(Duration::from_millis(300));
+                killed_at = Some(ck.meta.epoch);
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill(); // SIGKILL
+    child.wait().unwrap();
+    assert!(ended_early.is_none(), "the run ended ({ended_early:?}) before it could be killed: make the epochs longer");
+    let killed_at = killed_at.expect("no checkpoint within 10 minutes");
+    let partial = Checkpoint::load(&last_checkpoint(&killed)).unwrap();
+    assert!(partial.meta.epoch >= killed_at && partial.meta.epoch < epochs, "killed after the end?");
+    let o = afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let resumed = Checkpoint::load(&last_checkpoint(&killed)).unwrap();
+    assert_eq!((resumed.meta.step, resumed.meta.epoch), (reference.meta.step, reference.meta.epoch));
+    assert_eq!(resumed.params.len(), reference.params.len());
+    for (name, t) in &reference.params {
+        let (a, b) = (t.to_f32().unwrap(), resumed.params[name].to_f32().unwrap());
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst <= 1e-6, "`{name}` differs by {worst} after resume");
+    }
+    // The metrics file holds every step once, with the same losses.
+    let (a, b) = (losses(&whole), losses(&killed));
+    assert_eq!(a.iter().map(|s| s.0).collect::<Vec<_>>(), b.iter().map(|s| s.0).collect::<Vec<_>>());
+    for ((s, x), (_, y)) in a.iter().zip(&b) {
+        assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "step {s}: loss {x} vs {y}");
+    }
+    // Run again: the finished stage is not repeated.
+    let o = afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(Checkpoint::load(&last_checkpoint(&killed)).unwrap().meta.step, reference.meta.step);
+    // A changed config does not silently continue the old run.
+    let o =
+        afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet", "-s", "pretrain.optim.lr=0.001"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("different config"), "{}", text(&o));
+    for d in [whole, killed] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+#[test]
+fn a_diverging_loss_stops_with_its_step_and_the_last_good_checkpoint() {
+    let dir = scratch("nan");
+    let cfg = write_config(&dir, 2, "");
+    let o =
+        afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet", "-s", "pretrain.optim.lr=1e30"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("the loss became") && t.contains("at step"), "{t}");
+    assert!(t.contains("no checkpoint was written") || t.contains("last good checkpoint"), "{t}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn pipeline_inputs_are_checked_before_any_work() {
+    let dir = scratch("bad");
+    let cfg = write_config(&dir, 1, "");
+    let run = |args: &[&str]| afro().args(args).output().unwrap();
+    let c = cfg.to_str().unwrap();
+    // A misspelt key is named.
+    let o = run(&["pretrain", c, "-s", "pretrain.epochz=3"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("epochz"), "{}", text(&o));
+    // A missing config file.
+    let o = run(&["run", dir.join("nope.toml").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("nope.toml"), "{}", text(&o));
+    // Missing demos say how to make them.
+    std::fs::remove_file(dir.join("out/demos/dial-turn.mcap")).unwrap();
+    let o = run(&["pretrain", c]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("no demos at") && text(&o).contains("afro demos"), "{}", text(&o));
+    // A truncated demos file is named.
+    write_demos(&dir.join("out/demos/dial-turn.mcap"), 3, 20);
+    let p = dir.join("out/demos/dial-turn.mcap");
+    let bytes = std::fs::read(&p).unwrap();
+    std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(&["pretrain", c]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("dial-turn.mcap"), "{}", text(&o));
+    // A method without pretraining has no pretrain stage.
+    let o = run(&["pretrain", c, "--method", "dp3"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("no pretraining stage"), "{}", text(&o));
+    // Eval of a file that is not a checkpoint.
+    let o = run(&["eval", p.to_str().unwrap(), "--task", "dial-turn"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("not a valid safetensors"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
+    let dir = scratch("run");
+    let cfg = write_config(
+        &dir,
+        1,
+        "[policy]\nepochs = 2\nbatch = 8\neval_every = 1\neval_episodes = 3\neval_batch = 2\neval_max_steps = 12\n\
+         log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n",
+    );
+    let c = cfg.to_str().unwrap();
+    let o = afro().args(["run", c, "--quiet", "-s", "methods=[\"afro\", \"dp3\"]"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let out = dir.join("out");
+    for method in ["afro", "dp3"] {
+        let run = out.join("dial-turn").join(method).join("seed3");
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["method"], method);
+        assert_eq!(summary["difficulty"], "Easy");
+        let evals = afro_training::policy::read_evaluations(&run.join("policy/eval.jsonl")).unwrap();
+        assert_eq!(evals.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2], "{method}");
+        for e in &evals {
+            assert_eq!(e.episodes, 3);
+            assert!(e.successes <= 3 && (e.success_rate - e.successes as f64 / 3.0).abs() < 1e-12);
+        }
+        let last = Checkpoint::load(&run.join("policy/last.safetensors")).unwrap();
+        assert_eq!((last.meta.kind.as_str(), last.meta.epoch), ("policy", 2));
+        // The frozen AFRO encoder is the pretrained one; DP3 trains its own.
+        let pre = Checkpoint::load(&last_checkpoint(&dir)).unwrap();
+        let name = "encoder.mlp.0.weight";
+        let (p, q) = (&last.params[name], &pre.params[name]);
+        assert_eq!(p == q, method == "afro", "{method}: encoder weights frozen = {}", p == q);
+        assert!(run.join("pretrain").exists() == (method == "afro"));
+    }
+    let report = std::fs::read_to_string(out.join("report/report.md")).unwrap();
+    assert!(report.contains("dial-turn") && report.contains("afro") && report.contains("dp3"), "{report}");
+    assert!(text(&o).contains("report:"), "{}", text(&o));
+    // A checkpoint evaluates on its own, with the settings stored in it.
+    let ck = out.join("dial-turn/dp3/seed3/policy/last.safetensors");
+    let o = afro()
+        .args(["eval", ck.to_str().unwrap(), "--task", "dial-turn", "--episodes", "2", "--batch", "2"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("success") && text(&o).contains("/2)"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}

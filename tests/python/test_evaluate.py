@@ -1,0 +1,204 @@
+"""The closed-loop policy evaluator (mjx_envs/python/afro_envs/evaluate.py), on impl 'warp' on the CPU.
+
+One evaluator (dial-turn, 2 environments, 18 steps: chunks of 8, 8 and a cut one of 2) and one test policy whose
+behaviour is picked by a traced parameter, so the evaluator compiles once for the whole file:
+- mode 0: predictions encode horizon index, action dim, environment and the call's rng; the executed actions
+  must be predictions [1, 9) of each call, de-normalised, clipped to [-1, 1], cut at 18 steps;
+- mode 1: predictions carry the agent_pos history the policy saw; it must be the normalised agent_pos of steps
+  t - 1 and t (t = 0: repeated), as an independent replay of the executed actions through the env measures;
+- the point clouds the policy saw (captured by a host callback) are finite, in the reference crop box, and the
+  renderer's output at those steps of the replay, normalised;
+- mode 2: a constant normalised action comes back exactly de-normalised; new params and norm values do not
+  recompile; episode `first + i` does not depend on the batch it runs in.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("mujoco.mjx")
+pytest.importorskip("brax")
+pytest.importorskip("metaworld")
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "mjx_envs" / "python"))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from afro_envs.evaluate import PolicyEvaluator, policy_key  # noqa: E402
+from afro_envs.rollout import episode_keys  # noqa: E402
+
+TASK = "dial-turn"
+BATCH = 2
+STEPS = 18
+OBS, HORIZON, ACT = 2, 16, 8
+POINTS = 512
+SEED = 7
+
+# Non-trivial normalisations (normalised = x * scale + offset).
+PC_NORM = (np.array([1.5, 2.0, 2.5], np.float32), np.array([0.1, -1.2, -0.2], np.float32))
+AP_NORM = (np.full(9, 2.0, np.float32), np.tile(np.array([0.0, -1.2, -0.3], np.float32), 3))
+ACT_NORM = (np.array([0.8, 1.25, 2.0, 0.5], np.float32), np.array([0.1, -0.1, 0.2, -0.3], np.float32))
+IDENTITY = (np.ones(4, np.float32), np.zeros(4, np.float32))
+
+TRACES: list[int] = []
+CAPTURED: list[tuple[np.ndarray, np.ndarray]] = []  # (point_cloud, agent_pos) per policy call, in call order
+
+
+def _capture(pc, ap):
+    CAPTURED.append((np.asarray(pc).copy(), np.asarray(ap).copy()))
+
+
+def structured(h, d, b, u):
+    """Mode 0's normalised prediction for horizon index h, action dim d, environment b, call uniform u."""
+    return -0.9 + 0.1 * h + 0.02 * d + 0.03 * b + 0.25 * u
+
+
+def act_fn(params, obs, rng):
+    TRACES.append(1)
+    jax.debug.callback(_capture, obs["point_cloud"], obs["agent_pos"], ordered=True)
+    b_ = obs["agent_pos"].shape[0]
+    h = jnp.arange(HORIZON)[None, :, None]
+    d = jnp.arange(4)[None, None, :]
+    b = jnp.arange(b_)[:, None, None]
+    mode0 = structured(h, d, b, jax.random.uniform(rng, ()))
+    hist = obs["agent_pos"].reshape(b_, -1)  # [B, OBS * 9], oldest first
+    slots = jnp.zeros((b_, ACT * 4)).at[:, :hist.shape[1]].set(hist).reshape(b_, ACT, 4)
+    mode1 = jnp.zeros((b_, HORIZON, 4)).at[:, OBS - 1:OBS - 1 + ACT].set(slots)
+    mode2 = jnp.broadcast_to(params["target"], (b_, HORIZON, 4))
+    m = params["mode"]
+    return {"action": jnp.where(m == 0, mode0, jnp.where(m == 1, mode1, mode2))}
+
+
+def params(mode, target=(0.0, 0.0, 0.0, 0.0)):
+    return {"mode": jnp.int32(mode), "target": jnp.asarray(target, jnp.float32)}
+
+
+def norm(action=ACT_NORM):
+    return {"point_cloud": PC_NORM, "agent_pos": AP_NORM, "action": action}
+
+
+def call_starts():
+    return list(range(0, STEPS, ACT))  # the steps at which the policy is called
+
+
+@pytest.fixture(scope="module")
+def ev():
+    return PolicyEvaluator(TASK, BATCH, points=POINTS, obs_steps=OBS, horizon=HORIZON, action_steps=ACT,
+                           max_steps=STEPS, record=True)
+
+
+@pytest.fixture(scope="module")
+def history_run(ev):
+    """Mode 1 with captures, plus an independent replay of its executed actions through the env."""
+    CAPTURED.clear()
+    out = ev.evaluate(act_fn, params(1), norm(IDENTITY), SEED)
+    captured = list(CAPTURED)
+    reset, step = jax.jit(ev.venv.reset), jax.jit(ev.venv.step)
+    render = jax.jit(lambda d: ev.renderer.points(ev.renderer.depth(d)[0], d))
+    hand, right, left = (ev.env.scene.body("hand"), ev.env.scene.site("rightEndEffector"),
+                         ev.env.scene.site("leftEndEffector"))
+    needed = {max(t + k, 0) for t in call_starts() for k in range(-OBS + 1, 1)}
+    state = reset(episode_keys(SEED, 0, BATCH))
+    ap, pcs = [], {}
+    for t in range(STEPS):
+        d = state.pipeline_state
+        ap.append(np.concatenate([np.asarray(d.xpos[:, hand]), np.asarray(d.site_xpos[:, right]),
+                                  np.asarray(d.site_xpos[:, left])], -1))
+        if t in needed:
+            pcs[t] = np.asarray(render(d))
+        state = step(state, jnp.asarray(out["executed_actions"][:, t]))
+    return out, captured, np.stack(ap, 1), pcs
+
+
+def test_rejects_a_horizon_too_short_for_the_executed_chunk():
+    with pytest.raises(ValueError, match="horizon"):
+        PolicyEvaluator(TASK, 1, obs_steps=2, horizon=8, action_steps=8)
+
+
+def test_executes_predictions_1_to_9_of_each_call_denormalised_and_cut(ev):
+    out = ev.evaluate(act_fn, params(0), norm(), SEED)
+    got = out["executed_actions"]
+    assert got.shape == (BATCH, STEPS, 4) and out["agent_pos"].shape == (BATCH, STEPS, 9)
+    scale, offset = ACT_NORM
+    want = np.zeros((BATCH, STEPS, 4))
+    for t in range(STEPS):
+        call, k = divmod(t, ACT)
+        u = float(jax.random.uniform(policy_key(SEED, 0, call), ()))
+        for b in range(BATCH):
+            y = structured(OBS - 1 + k, np.arange(4), b, u)
+            want[b, t] = np.clip((y - offset) / scale, -1.0, 1.0)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    # Not vacuous: some values are clipped, most are not, and the three calls' rngs differ.
+    raw = np.abs(got) < 1.0 - 1e-6
+    assert raw.mean() > 0.5 and (~raw).any()
+    us = {float(jax.random.uniform(policy_key(SEED, 0, c), ())) for c in range(3)}
+    assert len(us) == 3
+    assert out["success"].dtype == bool and out["first_success"].shape == (BATCH,)
+    assert np.array_equal(out["success"], out["first_success"] >= 0)
+
+
+def test_policy_sees_the_normalised_agent_pos_of_steps_t_minus_1_and_t(history_run):
+    out, captured, ap_replay, _ = history_run
+    # The recorded agent_pos is the replay's (the env's state before each action).
+    np.testing.assert_allclose(out["agent_pos"], ap_replay, atol=1e-4)
+    scale, offset = AP_NORM
+    ex = out["executed_actions"]
+    assert len(captured) == len(call_starts())
+    for call, t in enumerate(call_starts()):
+        want = np.stack([ap_replay[:, max(t - 1, 0)], ap_replay[:, t]], 1) * scale + offset  # [B, 2, 9]
+        assert np.all(np.abs(want) < 1.0), "the encoding must not be clipped"
+        n = min(ACT, STEPS - t)
+        seen = ex[:, t:t + n].reshape(BATCH, -1)[:, :OBS * 9]  # what the policy put in its executed slots
+        if n * 4 >= OBS * 9:
+            np.testing.assert_allclose(seen.reshape(BATCH, OBS, 9), want, atol=1e-4)
+        np.testing.assert_allclose(captured[call][1], want, atol=1e-4)
+    # At t = 0 the first observation is repeated; later the two differ (the hand moves).
+    np.testing.assert_array_equal(captured[0][1][:, 0], captured[0][1][:, 1])
+    assert np.abs(captured[1][1][:, 0] - captured[1][1][:, 1]).max() > 1e-4
+
+
+def test_point_clouds_are_the_renderers_at_the_observed_steps(ev, history_run):
+    _, captured, _, pcs = history_run
+    scale, offset = PC_NORM
+    cam = ev.camera
+    rot, lo, hi = np.asarray(cam.crop_rotation), np.asarray(cam.crop_min), np.asarray(cam.crop_max)
+    cid = ev.renderer.cam_id
+    d0 = jax.jit(ev.venv.reset)(episode_keys(SEED, 0, BATCH)).pipeline_state
+    cam_pos, cam_mat = np.asarray(d0.cam_xpos[:, cid]), np.asarray(d0.cam_xmat[:, cid]).reshape(BATCH, 3, 3)
+    for call, t in enumerate(call_starts()):
+        pc = captured[call][0]
+        assert pc.shape == (BATCH, OBS, POINTS, 3) and np.all(np.isfinite(pc))
+        world = (pc - offset) / scale
+        for j, s in enumerate((max(t - 1, 0), t)):
+            np.testing.assert_allclose(world[:, j], pcs[s], atol=1e-4)
+        # In the reference crop box (camera frame turned by the crop rotation); the camera is fixed.
+        local = np.einsum("bopi,bij->bopj", world - cam_pos[:, None, None], cam_mat)
+        ref = local @ rot.T
+        assert np.all((ref >= lo - 1e-4) & (ref <= hi + 1e-4))
+        assert np.ptp(world[..., 2]) > 0.05, "points spread over the scene"
+
+
+def test_constant_action_round_trips_the_norm_without_recompiling(ev):
+    ev.evaluate(act_fn, params(2), norm(), SEED)  # compiled by now in any test order
+    traces = len(TRACES)
+    target = np.array([0.3, -0.6, 0.9, -0.2], np.float32)
+    first_clouds = []
+    for action_norm in (ACT_NORM, (np.array([3.0, 0.25, -1.5, 2.0], np.float32), np.array([0.5, 0.0, -2.0, 1.0]))):
+        scale, offset = (np.asarray(a, np.float32) for a in action_norm)
+        CAPTURED.clear()
+        out = ev.evaluate(act_fn, params(2, target * scale + offset), norm(action_norm), SEED)
+        first_clouds.append(CAPTURED[0][0])
+        np.testing.assert_allclose(out["executed_actions"], np.broadcast_to(target, (BATCH, STEPS, 4)), atol=1e-6)
+    assert len(TRACES) == traces, "new params and norm values recompiled the evaluator"
+    # Episode first + i is the same episode whatever batch it runs in (the hand starts the same in every episode
+    # of this task, so compare the scenes: the first point clouds).
+    CAPTURED.clear()
+    shifted = ev.evaluate(act_fn, params(2, target * ACT_NORM[0] + ACT_NORM[1]), norm(), SEED, first=1)
+    np.testing.assert_allclose(CAPTURED[0][0][0], first_clouds[0][1], atol=1e-5)
+    np.testing.assert_allclose(shifted["agent_pos"][0], out["agent_pos"][1], atol=1e-5)
+    assert np.abs(first_clouds[0][0] - first_clouds[0][1]).max() > 1e-2  # the two episodes' scenes differ

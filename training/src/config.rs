@@ -1,0 +1,364 @@
+//! The run config: one TOML file for the whole chain (demos -> pretraining -> policy -> evaluation -> report),
+//! with `-s key.path=value` overrides and a sweep over tasks x methods x seeds. Every table rejects unknown
+//! keys, so a misspelt key fails with its name.
+
+use afro_models::afro::AfroConfig;
+use afro_models::encoder::EncoderConfig;
+use afro_models::policy::{EncoderMode, PolicyConfig};
+use anyhow::{bail, Context};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Where runs go: OUT/demos/TASK.mcap, OUT/TASK/METHOD/seedN/, OUT/report/.
+    pub out: PathBuf,
+    pub tasks: Vec<String>,
+    pub methods: Vec<String>,
+    pub seeds: Vec<u64>,
+    /// Compute dtype of the networks: "f32" or "bf16" (parameters stay f32).
+    pub compute: String,
+    pub demos: DemosConfig,
+    pub pretrain: PretrainConfig,
+    pub policy: PolicyStageConfig,
+    /// Methods beyond the built-in ones (`afro`, `afro-finetune`, `dp3`), or redefinitions of them.
+    pub method: BTreeMap<String, MethodConfig>,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            out: PathBuf::from("runs/afro"),
+            tasks: vec!["dial-turn".into()],
+            methods: vec!["afro".into(), "dp3".into()],
+            seeds: vec![0],
+            compute: "f32".into(),
+            demos: DemosConfig::default(),
+            pretrain: PretrainConfig::default(),
+            policy: PolicyStageConfig::default(),
+            method: BTreeMap::new(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DemosConfig {
+    pub episodes: usize,
+    /// Environments rolled out at once.
+    pub batch: usize,
+    pub points: usize,
+    pub min_success_steps: usize,
+    pub seed: u64,
+    /// Steps per demo episode (default: the task's cap, 200 for MetaWorld).
+    pub steps: Option<usize>,
+}
+
+impl Default for DemosConfig {
+    fn default() -> Self {
+        DemosConfig { episodes: 25, batch: 25, points: 512, min_success_steps: 5, seed: 0, steps: None }
+    }
+}
+
+/// Optimiser settings shared by both stages (AdamW with warm-up + cosine decay over the stage).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
+    pub lr: f64,
+    pub b1: f64,
+    pub b2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    pub warmup_steps: u64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        OptimConfig { lr: 1e-4, b1: 0.95, b2: 0.999, eps: 1e-8, weight_decay: 1e-6, warmup_steps: 5 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PretrainConfig {
+    pub epochs: u64,
+    /// Windows per batch; each window gives (window - 1) / interval frame pairs.
+    pub batch: usize,
+    /// Frames per window (reference 33).
+    pub window: usize,
+    pub pad_before: usize,
+    pub pad_after: usize,
+    /// Normalise point clouds with the dataset's limits too (the reference does).
+    pub normalize_points: bool,
+    pub optim: OptimConfig,
+    /// Log metrics every this many steps.
+    pub log_every: u64,
+    /// Write `last.safetensors` every this many epochs (and at the end).
+    pub checkpoint_every: u64,
+    /// The AFRO objective (networks, VICReg, EMA schedule, interval k, ablation switches).
+    pub model: AfroConfig,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        PretrainConfig {
+            epochs: 300,
+            batch: 192,
+            window: 33,
+            pad_before: 1,
+            pad_after: 7,
+            normalize_points: true,
+            optim: OptimConfig::default(),
+            log_every: 10,
+            checkpoint_every: 10,
+            model: AfroConfig::default(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyStageConfig {
+    pub epochs: u64,
+    pub batch: usize,
+    /// Actions executed per policy call (reference 8).
+    pub action_steps: usize,
+    pub optim: OptimConfig,
+    /// Peak learning rate of a fine-tuned encoder (default: the policy's).
+    pub encoder_lr: Option<f64>,
+    pub log_every: u64,
+    /// Evaluate (and checkpoint) every this many epochs, and after the last.
+    pub eval_every: u64,
+    pub eval_episodes: usize,
+    /// Environments per evaluation batch.
+    pub eval_batch: usize,
+    /// Seed of the evaluation episodes (fixed across evaluations; distinct from the demos' seed).
+    pub eval_seed: u64,
+    /// Cut evaluation episodes at this many env steps (default: the task's cap, 200 for MetaWorld).
+    pub eval_max_steps: Option<usize>,
+    /// The policy network; its `encoder` and `encoder_mode` come from the method and the pretraining config.
+    pub model: PolicyConfig,
+}
+
+impl Default for PolicyStageConfig {
+    fn default() -> Self {
+        PolicyStageConfig {
+            epochs: 100,
+            batch: 128,
+            action_steps: 8,
+            optim: OptimConfig { warmup_steps: 0, ..OptimConfig::default() },
+            encoder_lr: None,
+            log_every: 10,
+            eval_every: 10,
+            eval_episodes: 50,
+            eval_batch: 50,
+            eval_seed: 1_000_000,
+            eval_max_steps: None,
+            model: PolicyConfig::default(),
+        }
+    }
+}
+
+/// What pretrains the encoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pretraining {
+    None,
+    Afro,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodConfig {
+    pub pretrain: Pretraining,
+    pub encoder: EncoderMode,
+}
+
+impl RunConfig {
+    /// Reads `path` and applies `key.path=value` overrides before checking the config.
+    pub fn load(path: &Path, overrides: &[String]) -> anyhow::Result<RunConfig> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+        Self::parse(&text, overrides).with_context(|| format!("config {}", path.display()))
+    }
+
+    pub fn parse(text: &str, overrides: &[String]) -> anyhow::Result<RunConfig> {
+        let mut doc: toml::Table = toml::from_str(text).map_err(|e| anyhow::anyhow!("{}", e.message()))?;
+        for o in overrides {
+            apply_override(&mut doc, o)?;
+        }
+        let cfg: RunConfig = toml::Value::Table(doc).try_into().map_err(|e: toml::de::Error| {
+            // serde's message names the unknown or mistyped key; keep it as the whole error.
+            anyhow::anyhow!("{}", e.message())
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.tasks.is_empty() || self.methods.is_empty() || self.seeds.is_empty() {
+            bail!("`tasks`, `methods` and `seeds` must each name at least one entry");
+        }
+        for t in &self.tasks {
+            afro_envs::registry::find(t).map_err(|e| anyhow::anyhow!("tasks: {e}"))?;
+        }
+        for m in &self.methods {
+            self.method_config(m)?;
+        }
+        if !matches!(self.compute.as_str(), "f32" | "bf16") {
+            bail!("compute = `{}`: expected \"f32\" or \"bf16\"", self.compute);
+        }
+        let positive = [
+            ("demos.episodes", self.demos.episodes as u64),
+            ("demos.batch", self.demos.batch as u64),
+            ("demos.points", self.demos.points as u64),
+            ("pretrain.epochs", self.pretrain.epochs),
+            ("pretrain.batch", self.pretrain.batch as u64),
+            ("pretrain.log_every", self.pretrain.log_every),
+            ("pretrain.checkpoint_every", self.pretrain.checkpoint_every),
+            ("policy.epochs", self.policy.epochs),
+            ("policy.batch", self.policy.batch as u64),
+            ("policy.action_steps", self.policy.action_steps as u64),
+            ("policy.log_every", self.policy.log_every),
+            ("policy.eval_every", self.policy.eval_every),
+            ("policy.eval_episodes", self.policy.eval_episodes as u64),
+            ("policy.eval_batch", self.policy.eval_batch as u64),
+        ];
+        for (key, v) in positive {
+            if v == 0 {
+                bail!("{key} must be at least 1");
+            }
+        }
+        let k = self.pretrain.model.interval;
+        if k == 0 || self.pretrain.window < k + 1 || !(self.pretrain.window - 1).is_multiple_of(k) {
+            bail!(
+                "pretrain.window = {} with pretrain.model.interval = {k}: window - 1 must be a positive multiple of \
+                 the interval",
+                self.pretrain.window
+            );
+        }
+        let p = &self.policy.model;
+        if p.obs_steps == 0 || p.obs_steps - 1 + self.policy.action_steps > p.horizon {
+            bail!(
+                "policy: obs_steps - 1 + action_steps ({} - 1 + {}) must fit in the horizon {}",
+                p.obs_steps,
+                self.policy.action_steps,
+                p.horizon
+            );
+        }
+        for (key, o) in [("pretrain.optim", &self.pretrain.optim), ("policy.optim", &self.policy.optim)] {
+            if !(o.lr > 0.0 && o.lr.is_finite()) {
+                bail!("{key}.lr must be positive, got {}", o.lr);
+            }
+        }
+        Ok(())
+    }
+
+    /// A method by name: the config's own `[method.NAME]` or a built-in.
+    pub fn method_config(&self, name: &str) -> anyhow::Result<MethodConfig> {
+        if let Some(m) = self.method.get(name) {
+            return Ok(m.clone());
+        }
+        Ok(match name {
+            "afro" => MethodConfig { pretrain: Pretraining::Afro, encoder: EncoderMode::Frozen },
+            "afro-finetune" => MethodConfig { pretrain: Pretraining::Afro, encoder: EncoderMode::Finetune },
+            "dp3" => MethodConfig { pretrain: Pretraining::None, encoder: EncoderMode::Scratch },
+            other => bail!(
+                "method `{other}` is neither built in (afro, afro-finetune, dp3) nor defined in a [method.{other}] table"
+            ),
+        })
+    }
+
+    /// The encoder both stages use (the pretraining model's).
+    pub fn encoder(&self) -> &EncoderConfig {
+        &self.pretrain.model.encoder
+    }
+
+    pub fn demos_path(&self, task: &str) -> PathBuf {
+        self.out.join("demos").join(format!("{task}.mcap"))
+    }
+
+    pub fn run_dir(&self, task: &str, method: &str, seed: u64) -> PathBuf {
+        self.out.join(task).join(method).join(format!("seed{seed}"))
+    }
+
+    /// The pretrained encoder is shared by every method with the same pretraining on a task and seed.
+    pub fn pretrain_dir(&self, task: &str, pretraining: Pretraining, seed: u64) -> PathBuf {
+        let name = match pretraining {
+            Pretraining::None => "none",
+            Pretraining::Afro => "afro",
+        };
+        self.out.join(task).join(format!("pretrain-{name}")).join(format!("seed{seed}"))
+    }
+}
+
+/// `a.b.c=value`: value parsed as TOML (number, bool, array, quoted string), else taken as a bare string.
+fn apply_override(doc: &mut toml::Table, spec: &str) -> anyhow::Result<()> {
+    let (path, raw) = spec.split_once('=').with_context(|| format!("-s `{spec}`: expected key.path=value"))?;
+    let raw = raw.trim();
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    if keys.iter().any(|k| k.is_empty()) {
+        bail!("-s `{spec}`: empty key in `{path}`");
+    }
+    let mut table = doc;
+    for k in &keys[..keys.len() - 1] {
+        let entry = table.entry(k.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry.as_table_mut().with_context(|| format!("-s `{spec}`: `{k}` is not a table"))?;
+    }
+    table.insert(keys[keys.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_reach_nested_tables_and_parse_values() {
+        let cfg = RunConfig::parse(
+            "tasks = [\"push\"]\n[pretrain]\nepochs = 3\n",
+            &["pretrain.model.fdm.hidden=32".into(), "policy.eval_episodes=7".into(), "methods=[\"dp3\"]".into()],
+        )
+        .unwrap();
+        assert_eq!(cfg.pretrain.epochs, 3);
+        assert_eq!(cfg.pretrain.model.fdm.hidden, 32);
+        assert_eq!(cfg.policy.eval_episodes, 7);
+        assert_eq!(cfg.methods, vec!["dp3".to_string()]);
+        assert_eq!(cfg.tasks, vec!["push".to_string()]);
+    }
+
+    #[test]
+    fn bad_keys_and_values_name_the_cause() {
+        let e = RunConfig::parse("[pretrain]\nepochz = 3\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("epochz"), "{e}");
+        let e = RunConfig::parse("tasks = [\"push-it\"]\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("push-it"), "{e}");
+        let e = RunConfig::parse("methods = [\"mae\"]\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("mae") && e.contains("[method.mae]"), "{e}");
+        let e = RunConfig::parse("[pretrain]\nwindow = 10\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("window"), "{e}");
+        let e = RunConfig::parse("", &["policy.batch=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("policy.batch"), "{e}");
+        let e = RunConfig::parse("", &["nonsense".into()]).unwrap_err().to_string();
+        assert!(e.contains("key.path=value"), "{e}");
+        let e = RunConfig::parse("[policy]\nepochs = \"ten\"\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("invalid type") || e.contains("expected"), "{e}");
+    }
+
+    #[test]
+    fn methods_resolve_builtin_and_custom() {
+        let cfg = RunConfig::parse(
+            "methods = [\"afro\", \"mine\"]\n[method.mine]\npretrain = \"afro\"\nencoder = \"finetune\"\n",
+            &[],
+        )
+        .unwrap();
+        assert_eq!(cfg.method_config("afro").unwrap().encoder, EncoderMode::Frozen);
+        assert_eq!(cfg.method_config("mine").unwrap().encoder, EncoderMode::Finetune);
+        assert_eq!(cfg.method_config("dp3").unwrap().pretrain, Pretraining::None);
+    }
+}

@@ -1,0 +1,78 @@
+//! Encoder features of demo frames for the report's linear probe and t-SNE: `features` [N, D] from a policy
+//! checkpoint's encoder (the frozen pretrained one for AFRO, the co-trained one for DP3) on evenly spaced
+//! frames, with the raw `agent_pos` as the state to probe for.
+
+use crate::checkpoint::{self, Checkpoint};
+use crate::dataset::Demos;
+use crate::normalize::Normalizer;
+use afro_dsl::{Dim, ModelBuilder};
+use afro_lowering::{LowerOptions, Model};
+use afro_models::encoder::{encode, EncoderConfig};
+use anyhow::Context;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::path::Path;
+
+/// Frames encoded per call (the last chunk is padded, so one compilation serves all).
+const CHUNK: usize = 256;
+
+pub fn write(
+    py: Python<'_>,
+    encoder: &EncoderConfig,
+    demos: &Demos,
+    policy_checkpoint: &Path,
+    max_frames: usize,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let ck = Checkpoint::load(policy_checkpoint)?;
+    let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer).context("the checkpoint's normaliser")?;
+    let n_points = demos.shape.points;
+    let mut b = ModelBuilder::new("encoder_features");
+    b.example_dim("B", CHUNK);
+    let pc = b.input_f32("points", vec![Dim::sym("batch", "B"), Dim::new("points", n_points), Dim::new("xyz", 3)])?;
+    let z = encode(&mut b, "encoder", &pc, encoder)?;
+    b.output("z", &z)?;
+    let model = Model::lower(py, b.finish()?, None, LowerOptions::default())?;
+    let params = PyDict::new(py);
+    for p in &model.graph().params {
+        let t =
+            ck.params.get(&p.name).with_context(|| format!("{} has no `{}`", policy_checkpoint.display(), p.name))?;
+        params.set_item(&p.name, checkpoint::tensor_to_py(py, t).map_err(describe)?)?;
+    }
+    // Evenly spaced (episode, frame) picks.
+    let all: Vec<(usize, usize)> =
+        demos.episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect();
+    let stride = all.len().div_ceil(max_frames.max(1)).max(1);
+    let picks: Vec<(usize, usize)> = all.into_iter().step_by(stride).collect();
+    let dim = encoder.out();
+    let s_dim = demos.shape.agent_pos_dim;
+    let (mut features, mut state) = (Vec::with_capacity(picks.len() * dim), Vec::with_capacity(picks.len() * s_dim));
+    for chunk in picks.chunks(CHUNK) {
+        let mut pts = vec![0f32; CHUNK * n_points * 3];
+        for (i, &(e, t)) in chunk.iter().enumerate() {
+            let dst = &mut pts[i * n_points * 3..(i + 1) * n_points * 3];
+            dst.copy_from_slice(demos.episodes[e].points_at(t));
+            norm.normalize_points(dst)?;
+            let ep = &demos.episodes[e];
+            state.extend_from_slice(&ep.agent_pos[t * s_dim..(t + 1) * s_dim]);
+        }
+        let inputs = PyDict::new(py);
+        inputs.set_item("points", crate::stage::device_array(py, &pts, &[CHUNK, n_points, 3])?)?;
+        let out = model.apply(py, params.as_any(), inputs.as_any(), None, false).map_err(describe)?;
+        let z = checkpoint::tensor_from_py(&out.get_item("z")?.context("encoder output")?).map_err(describe)?;
+        let z = z.to_f32().context("f32 features")?;
+        features.extend_from_slice(&z[..chunk.len() * dim]);
+    }
+    let task_id = vec![0; picks.len()];
+    let f = afro_report::features::Features {
+        n: picks.len(),
+        dim,
+        features,
+        state_dim: s_dim,
+        state,
+        task_id,
+        tasks: vec![demos.info.task.clone()],
+    };
+    f.save(out).map_err(|e| anyhow::anyhow!("{e}"))
+}

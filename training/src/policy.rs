@@ -1,0 +1,366 @@
+//! Policy training on a frozen, fine-tuned or from-scratch encoder, with a batched closed-loop MJX evaluation
+//! every `eval_every` epochs (fixed episode seeds, DDIM inside the jitted rollout). Checkpoints follow the
+//! evaluations: `last.safetensors` (parameters, optimiser state, step) and `best.safetensors` (highest success).
+
+use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
+use crate::config::{MethodConfig, PolicyStageConfig, RunConfig};
+use crate::dataset::Demos;
+use crate::metrics::MetricsLog;
+use crate::normalize::{Limits, Normalizer};
+use crate::prefetch::Prefetcher;
+use crate::pretrain::compute_options;
+use crate::stage::{self, Start};
+use crate::windows::PolicySampler;
+use afro_dsl::ParamGroup;
+use afro_envs::evaluate::PolicyEvaluator;
+use afro_lowering::{Model, TrainStep};
+use afro_models::policy::{policy_objective, policy_sampler, EncoderMode, PolicyConfig};
+use anyhow::{bail, Context};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyTuple};
+use serde::Serialize;
+use serde_json::{Map, Value};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Serialize)]
+struct Identity<'a> {
+    seed: u64,
+    compute: &'a str,
+    demos: &'a Path,
+    demo_frames: usize,
+    method: &'a MethodConfig,
+    encoder_from: Option<&'a Path>,
+    policy: &'a PolicyStageConfig,
+    model: &'a PolicyConfig,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Evaluation {
+    pub epoch: u64,
+    pub success_rate: f64,
+    pub successes: usize,
+    pub episodes: usize,
+    pub seconds: f64,
+}
+
+pub struct Outcome {
+    pub evaluations: Vec<Evaluation>,
+    pub seconds: f64,
+    pub checkpoint: PathBuf,
+}
+
+/// The policy network as the pipeline runs it: the dataset's shapes, the pretraining encoder, the method's mode.
+pub fn model_config(cfg: &RunConfig, demos: &Demos, mode: EncoderMode) -> PolicyConfig {
+    PolicyConfig {
+        points: demos.shape.points,
+        state_dim: demos.shape.agent_pos_dim,
+        action_dim: demos.shape.action_dim,
+        encoder: cfg.encoder().clone(),
+        encoder_mode: mode,
+        ..cfg.policy.model.clone()
+    }
+}
+
+/// The normaliser as the evaluator takes it: {field: (scale, offset) as float32 arrays, or None}.
+pub fn norm_dict<'py>(py: Python<'py>, n: &Normalizer) -> PyResult<Bound<'py, PyDict>> {
+    let np = py.import("numpy")?;
+    let pair = |l: &Limits| -> PyResult<Bound<'py, PyTuple>> {
+        let a = |v: &[f32]| np.call_method1("asarray", (v.to_vec(), "float32"));
+        PyTuple::new(py, [a(&l.scale)?, a(&l.offset)?])
+    };
+    let d = PyDict::new(py);
+    match &n.point_cloud {
+        Some(l) => d.set_item("point_cloud", pair(l)?)?,
+        None => d.set_item("point_cloud", py.None())?,
+    }
+    d.set_item("agent_pos", pair(&n.agent_pos)?)?;
+    d.set_item("action", pair(&n.action)?)?;
+    Ok(d)
+}
+
+/// Copies every `encoder.*` parameter of a pretraining checkpoint into `params` (names and shapes must match).
+fn load_encoder<'py>(params: &Bound<'py, PyDict>, from: &Path) -> anyhow::Result<()> {
+    let py = params.py();
+    let ck = Checkpoint::load(from)?;
+    let mut copied = 0;
+    for (k, v) in params.iter() {
+        let name: String = k.extract()?;
+        if !name.starts_with("encoder.") {
+            continue;
+        }
+        let Some(t) = ck.params.get(&name) else {
+            bail!("the pretrained checkpoint {} has no `{name}`: its encoder config differs", from.display());
+        };
+        let shape: Vec<usize> = v.getattr("shape")?.extract()?;
+        if shape != t.shape {
+            bail!("`{name}` is {:?} in {} but {shape:?} in the policy", t.shape, from.display());
+        }
+        params.set_item(&name, checkpoint::tensor_to_py(py, t)?)?;
+        copied += 1;
+    }
+    if copied == 0 {
+        bail!("the policy has no `encoder.*` parameters to load from {}", from.display());
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    py: Python<'_>,
+    cfg: &RunConfig,
+    task: &str,
+    method: &MethodConfig,
+    demos: &Demos,
+    demos_path: &Path,
+    encoder_from: Option<&Path>,
+    seed: u64,
+    dir: &Path,
+    quiet: bool,
+) -> anyhow::Result<Outcome> {
+    let p = &cfg.policy;
+    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let pc = model_config(cfg, demos, method.encoder);
+    if method.encoder != EncoderMode::Scratch && encoder_from.is_none() {
+        bail!("encoder mode {:?} needs a pretrained encoder", method.encoder);
+    }
+    let identity = toml::to_string(&Identity {
+        seed,
+        compute: &cfg.compute,
+        demos: demos_path,
+        demo_frames: demos.frames(),
+        method,
+        encoder_from,
+        policy: p,
+        model: &pc,
+    })?;
+    let started = Instant::now();
+    let eval_path = dir.join("eval.jsonl");
+    let start = stage::start(dir, "policy", &identity)?;
+    if let Start::Done(_) = &start {
+        return Ok(Outcome {
+            evaluations: read_evaluations(&eval_path)?,
+            seconds: seconds_of(&start),
+            checkpoint: dir.join("last.safetensors"),
+        });
+    }
+
+    let norm = Normalizer::fit(demos, cfg.pretrain.normalize_points)?;
+    let sampler =
+        Arc::new(PolicySampler::new(demos, &norm, pc.horizon, pc.obs_steps, pc.obs_steps - 1, p.action_steps - 1)?);
+    let steps_per_epoch = crate::prefetch::batches_per_epoch(sampler.len(), p.batch)? as u64;
+    let total = steps_per_epoch * p.epochs;
+    let groups = match (method.encoder, p.encoder_lr) {
+        (EncoderMode::Finetune, Some(lr)) => vec![ParamGroup { prefix: "encoder.".into(), lr }],
+        _ => vec![],
+    };
+    let opts = compute_options(cfg);
+    let graph = policy_objective(&pc)?;
+    let train = TrainStep::new(py, graph.clone(), "loss", &stage::optimizer(&p.optim, total, groups), opts)?;
+    let init = Model::lower(py, graph, Some(&["loss"]), opts)?;
+    let act = Model::lower(py, policy_sampler(&pc)?, None, opts)?;
+    let evaluator = PolicyEvaluator::with_max_steps(
+        py,
+        task,
+        p.eval_batch,
+        pc.points,
+        pc.obs_steps,
+        pc.horizon,
+        p.action_steps,
+        p.eval_max_steps,
+    )
+    .map_err(describe)
+    .with_context(|| format!("building the evaluation environments of `{task}`"))?;
+    let norms = norm_dict(py, &norm)?;
+
+    let (mut params, mut opt_state, mut step, first_epoch, seconds_before) = match &start {
+        Start::Resume(ck) => {
+            let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?.into_any();
+            let like = train.init_state(py, &params).map_err(describe)?;
+            let state = checkpoint::leaves_to_py(&like, &ck.opt_state).map_err(describe)?;
+            (params, state, ck.meta.step, ck.meta.epoch, seconds_of(&start))
+        }
+        _ => {
+            let params = init.init(py, seed).map_err(describe)?;
+            if let Some(from) = encoder_from {
+                load_encoder(&params, from)?;
+            }
+            let params = params.into_any();
+            let state = train.init_state(py, &params).map_err(describe)?;
+            (params, state, 0, 0, 0.0)
+        }
+    };
+    let resumed = matches!(start, Start::Resume(_));
+    let mut log = MetricsLog::open(&dir.join("metrics.jsonl"), "step", resumed.then_some(step))?;
+    let mut eval_log = MetricsLog::open(&eval_path, "epoch", resumed.then_some(first_epoch))?;
+    let mut evaluations = if resumed { read_evaluations(&eval_path)? } else { vec![] };
+    let mut best = evaluations.iter().map(|e| e.success_rate).fold(f64::NEG_INFINITY, f64::max);
+    let norm_json = serde_json::to_string(&norm)?;
+    let bar = stage::progress(total, "policy", quiet);
+    bar.set_position(step);
+    let (mut window_start, mut window_steps) = (Instant::now(), 0u64);
+    let shapes = sampler.shapes(p.batch);
+    for epoch in first_epoch..p.epochs {
+        let mut batches = Prefetcher::new(sampler.clone(), p.batch, seed, epoch)?;
+        while let Some(batch) = batches.next_batch()? {
+            let inputs = PyDict::new(py);
+            inputs.set_item("point_cloud", stage::device_array(py, batch.point_cloud(), &shapes.point_cloud)?)?;
+            inputs.set_item("agent_pos", stage::device_array(py, batch.agent_pos(), &shapes.agent_pos)?)?;
+            inputs.set_item("action", stage::device_array(py, batch.action(), &shapes.action)?)?;
+            batches.recycle(batch);
+            let rng = stage::step_rng(py, seed, step)?;
+            let (new_params, new_state, metrics) =
+                train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
+            (params, opt_state) = (new_params, new_state);
+            step += 1;
+            window_steps += 1;
+            bar.inc(1);
+            if step % p.log_every == 0 || step % steps_per_epoch == 0 {
+                let values = stage::scalars(&metrics).map_err(describe)?;
+                let loss = values.iter().find(|(k, _)| k == "loss").map(|(_, v)| *v).unwrap_or(f64::NAN);
+                if !loss.is_finite() {
+                    bar.abandon();
+                    return Err(stage::non_finite(dir, "policy", loss, step, epoch));
+                }
+                let rate = (window_steps * p.batch as u64) as f64 / window_start.elapsed().as_secs_f64();
+                let mut rec = Map::new();
+                rec.insert("step".into(), step.into());
+                rec.insert("epoch".into(), epoch.into());
+                for (k, v) in &values {
+                    rec.insert(k.clone(), Value::from(*v));
+                }
+                rec.insert("samples_per_s".into(), rate.into());
+                log.write(&rec)?;
+                bar.set_message(format!("loss {loss:.4} {rate:.0} samples/s"));
+                (window_start, window_steps) = (Instant::now(), 0);
+            }
+        }
+        let done = epoch + 1;
+        if done % p.eval_every != 0 && done != p.epochs {
+            continue;
+        }
+        bar.set_message(format!("evaluating {} episodes", p.eval_episodes));
+        let t0 = Instant::now();
+        let result = evaluator
+            .evaluate(py, act.apply_fn.bind(py).as_any(), &params, norms.as_any(), p.eval_seed, p.eval_episodes)
+            .map_err(describe)
+            .context("policy evaluation")?;
+        let successes = result.success.iter().filter(|s| **s).count();
+        let e = Evaluation {
+            epoch: done,
+            success_rate: successes as f64 / result.success.len() as f64,
+            successes,
+            episodes: result.success.len(),
+            seconds: t0.elapsed().as_secs_f64(),
+        };
+        let rec = serde_json::to_value(&e)?.as_object().cloned().unwrap_or_default();
+        eval_log.write(&rec)?;
+        bar.println(format!(
+            "policy {task}: epoch {done} success {:.0}% ({}/{}), evaluation {:.0} s",
+            100.0 * e.success_rate,
+            e.successes,
+            e.episodes,
+            e.seconds
+        ));
+        let seconds = seconds_before + started.elapsed().as_secs_f64();
+        let meta = |extra: Vec<(&str, String)>| CheckpointMeta {
+            kind: "policy".into(),
+            step,
+            epoch: done,
+            config: identity.clone(),
+            normalizer: norm_json.clone(),
+            extra: extra.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        };
+        if e.success_rate > best {
+            best = e.success_rate;
+            stage::save(dir, "best.safetensors", meta(vec![("success_rate", best.to_string())]), &params, None)?;
+        }
+        evaluations.push(e);
+        let extra = vec![("seconds", seconds.to_string()), ("done", (done == p.epochs).to_string())];
+        stage::save(dir, "last.safetensors", meta(extra), &params, Some(&opt_state))?;
+    }
+    bar.finish();
+    Ok(Outcome {
+        evaluations,
+        seconds: seconds_before + started.elapsed().as_secs_f64(),
+        checkpoint: dir.join("last.safetensors"),
+    })
+}
+
+fn seconds_of(start: &Start) -> f64 {
+    match start {
+        Start::Resume(ck) | Start::Done(ck) => ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0),
+        Start::Fresh => 0.0,
+    }
+}
+
+pub fn read_evaluations(path: &Path) -> anyhow::Result<Vec<Evaluation>> {
+    if !path.exists() {
+        return Ok(vec![]);
+    }
+    let num = |r: &Map<String, Value>, k: &str| r.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN);
+    Ok(crate::metrics::read(path)?
+        .iter()
+        .map(|r| Evaluation {
+            epoch: num(r, "epoch") as u64,
+            success_rate: num(r, "success_rate"),
+            successes: num(r, "successes") as usize,
+            episodes: num(r, "episodes") as usize,
+            seconds: num(r, "seconds"),
+        })
+        .collect())
+}
+
+/// Evaluates a policy checkpoint (`last` or `best`) on `episodes` episodes of `task`; the network, the
+/// normaliser and the action protocol come from the checkpoint itself.
+pub fn evaluate_checkpoint(
+    py: Python<'_>,
+    path: &Path,
+    task: &str,
+    episodes: usize,
+    batch: usize,
+    seed: u64,
+) -> anyhow::Result<afro_envs::evaluate::EvalResult> {
+    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let ck = Checkpoint::load(path)?;
+    if ck.meta.kind != "policy" {
+        bail!("{} is a `{}` checkpoint, not a policy", path.display(), ck.meta.kind);
+    }
+    let identity: toml::Table = toml::from_str(&ck.meta.config)
+        .with_context(|| format!("{}: the stored config is not TOML", path.display()))?;
+    let model: PolicyConfig = identity
+        .get("model")
+        .cloned()
+        .context("the stored config has no [model]")?
+        .try_into()
+        .with_context(|| format!("{}: the stored policy model config", path.display()))?;
+    let stage: PolicyStageConfig = identity
+        .get("policy")
+        .cloned()
+        .context("the stored config has no [policy]")?
+        .try_into()
+        .with_context(|| format!("{}: the stored policy settings", path.display()))?;
+    let compute = identity.get("compute").and_then(|v| v.as_str()).unwrap_or("f32");
+    let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer)
+        .with_context(|| format!("{}: the stored normaliser", path.display()))?;
+    let opts = afro_lowering::LowerOptions { compute: afro_dsl::DType::parse(compute).context("compute dtype")? };
+    let act = Model::lower(py, policy_sampler(&model)?, None, opts)?;
+    let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?;
+    let evaluator = PolicyEvaluator::with_max_steps(
+        py,
+        task,
+        batch,
+        model.points,
+        model.obs_steps,
+        model.horizon,
+        stage.action_steps,
+        stage.eval_max_steps,
+    )
+    .map_err(describe)?;
+    let norms = norm_dict(py, &norm)?;
+    evaluator
+        .evaluate(py, act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
+        .map_err(describe)
+}

@@ -1,0 +1,209 @@
+//! AFRO pretraining: one jitted train step (parameters and optimiser state stay on the device, buffers
+//! donated), the EMA teacher update after every step with the per-epoch momentum schedule, metrics to JSONL,
+//! `last.safetensors` every `checkpoint_every` epochs (atomic), `best.safetensors` at the lowest epoch loss.
+//! Everything random is a function of (seed, epoch, step), so a killed run resumed from its checkpoint ends
+//! where an uninterrupted one does.
+
+use crate::checkpoint::{self, CheckpointMeta};
+use crate::config::{PretrainConfig, RunConfig};
+use crate::dataset::Demos;
+use crate::metrics::MetricsLog;
+use crate::normalize::Normalizer;
+use crate::prefetch::Prefetcher;
+use crate::stage::{self, Start};
+use crate::windows::PairSampler;
+use afro_lowering::{LowerOptions, Model, TrainStep};
+use afro_models::afro::{afro_objective, AfroConfig, TeacherInit, ENCODER, TARGET_ENCODER};
+use anyhow::Context;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use serde::Serialize;
+use serde_json::{Map, Value};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The settings a checkpoint must agree with to be resumed.
+#[derive(Serialize)]
+struct Identity<'a> {
+    seed: u64,
+    compute: &'a str,
+    demos: &'a Path,
+    demo_frames: usize,
+    pretrain: &'a PretrainConfig,
+}
+
+pub struct Outcome {
+    /// `last.safetensors` of the finished stage (its `encoder.*` parameters are the pretrained encoder).
+    pub checkpoint: PathBuf,
+    pub seconds: f64,
+    pub steps: u64,
+    pub final_loss: f64,
+}
+
+/// The objective as the pipeline runs it: the dataset's point count, everything else from the config.
+pub fn objective_config(cfg: &RunConfig, points: usize) -> AfroConfig {
+    AfroConfig { points, ..cfg.pretrain.model.clone() }
+}
+
+pub fn compute_options(cfg: &RunConfig) -> LowerOptions {
+    let dtype = afro_dsl::DType::parse(&cfg.compute).expect("validated");
+    LowerOptions { compute: dtype }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    py: Python<'_>,
+    cfg: &RunConfig,
+    demos: &Demos,
+    demos_path: &Path,
+    seed: u64,
+    dir: &Path,
+    quiet: bool,
+) -> anyhow::Result<Outcome> {
+    let p = &cfg.pretrain;
+    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let identity = toml::to_string(&Identity {
+        seed,
+        compute: &cfg.compute,
+        demos: demos_path,
+        demo_frames: demos.frames(),
+        pretrain: p,
+    })?;
+    let started = Instant::now();
+    let start = stage::start(dir, "pretrain", &identity)?;
+    if let Start::Done(ck) = &start {
+        let seconds = ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0);
+        let final_loss = ck.meta.extra.get("final_loss").and_then(|s| s.parse().ok()).unwrap_or(f64::NAN);
+        return Ok(Outcome { checkpoint: dir.join("last.safetensors"), seconds, steps: ck.meta.step, final_loss });
+    }
+
+    let norm = Normalizer::fit(demos, p.normalize_points)?;
+    let sampler = Arc::new(PairSampler::new(demos, &norm, p.window, p.model.interval, p.pad_before, p.pad_after)?);
+    let steps_per_epoch = crate::prefetch::batches_per_epoch(sampler.len(), p.batch)? as u64;
+    let total = steps_per_epoch * p.epochs;
+    let pairs = sampler.pairs_per_window() * p.batch;
+    let points = demos.shape.points;
+
+    let model_cfg = objective_config(cfg, points);
+    let graph = afro_objective(&model_cfg)?;
+    let opts = compute_options(cfg);
+    let optimizer = stage::optimizer(&p.optim, total, vec![]);
+    let train = TrainStep::new(py, graph.clone(), "loss", &optimizer, opts)?;
+    let model = Model::lower(py, graph, Some(&["loss"]), opts)?;
+    let ema = afro_lowering::teacher::teacher_ema(py, ENCODER, TARGET_ENCODER).map_err(describe)?;
+
+    let (mut params, mut opt_state, mut step, first_epoch, mut best, mut seconds_before) = match &start {
+        Start::Resume(ck) => {
+            let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?.into_any();
+            let like = train.init_state(py, &params).map_err(describe)?;
+            let state = checkpoint::leaves_to_py(&like, &ck.opt_state).map_err(describe)?;
+            let best = ck.meta.extra.get("best_loss").and_then(|s| s.parse().ok()).unwrap_or(f64::INFINITY);
+            let secs = ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0);
+            (params, state, ck.meta.step, ck.meta.epoch, best, secs)
+        }
+        _ => {
+            let mut params = model.init(py, seed).map_err(describe)?;
+            if model_cfg.teacher_init == TeacherInit::Copy {
+                params =
+                    afro_lowering::teacher::copy_into_teacher(&params, ENCODER, TARGET_ENCODER).map_err(describe)?;
+            }
+            let params = params.into_any();
+            let state = train.init_state(py, &params).map_err(describe)?;
+            (params, state, 0, 0, f64::INFINITY, 0.0)
+        }
+    };
+    let resumed = matches!(start, Start::Resume(_));
+    let mut log = MetricsLog::open(&dir.join("metrics.jsonl"), "step", resumed.then_some(step))?;
+    let bar = stage::progress(total, "pretrain", quiet);
+    bar.set_position(step);
+    let norm_json = serde_json::to_string(&norm)?;
+    let meta = |step: u64, epoch: u64, extra: Vec<(&str, String)>| CheckpointMeta {
+        kind: "pretrain".into(),
+        step,
+        epoch,
+        config: identity.clone(),
+        normalizer: norm_json.clone(),
+        extra: extra.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+    };
+    let mut last_loss = f64::NAN;
+    let mut window_start = Instant::now();
+    let mut window_steps = 0u64;
+    for epoch in first_epoch..p.epochs {
+        let momentum = model_cfg.ema.momentum(epoch as usize);
+        let m = py.import("jax.numpy")?.call_method1("float32", (momentum,))?;
+        let (mut epoch_loss, mut epoch_logged) = (0.0, 0u32);
+        let mut batches = Prefetcher::new(sampler.clone(), p.batch, seed, epoch)?;
+        while let Some(batch) = batches.next_batch()? {
+            let inputs = PyDict::new(py);
+            let shape = [pairs, points, 3];
+            inputs.set_item("obs_t", stage::device_array(py, batch.obs_t(), &shape)?)?;
+            inputs.set_item("obs_tk", stage::device_array(py, batch.obs_tk(), &shape)?)?;
+            batches.recycle(batch);
+            let rng = stage::step_rng(py, seed, step)?;
+            let (new_params, new_state, metrics) =
+                train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
+            params = ema.bind(py).call1((new_params, &m)).map_err(describe)?;
+            opt_state = new_state;
+            step += 1;
+            window_steps += 1;
+            bar.inc(1);
+            let last_of_epoch = step % steps_per_epoch == 0;
+            if step % p.log_every == 0 || last_of_epoch {
+                let values = stage::scalars(&metrics).map_err(describe)?;
+                let loss = values.iter().find(|(k, _)| k == "loss").map(|(_, v)| *v).unwrap_or(f64::NAN);
+                if !loss.is_finite() {
+                    bar.abandon();
+                    return Err(stage::non_finite(dir, "pretrain", loss, step, epoch));
+                }
+                let rate = (window_steps * pairs as u64) as f64 / window_start.elapsed().as_secs_f64();
+                let mut rec = Map::new();
+                rec.insert("step".into(), step.into());
+                rec.insert("epoch".into(), epoch.into());
+                for (k, v) in &values {
+                    rec.insert(k.clone(), Value::from(*v));
+                }
+                rec.insert("ema_momentum".into(), momentum.into());
+                rec.insert("pairs_per_s".into(), rate.into());
+                log.write(&rec)?;
+                bar.set_message(format!("loss {loss:.4} {rate:.0} pairs/s"));
+                (window_start, window_steps) = (Instant::now(), 0);
+                epoch_loss += loss;
+                epoch_logged += 1;
+                last_loss = loss;
+            }
+        }
+        let done = epoch + 1;
+        let mean = epoch_loss / epoch_logged.max(1) as f64;
+        let seconds = seconds_before + started.elapsed().as_secs_f64();
+        if mean < best {
+            best = mean;
+            stage::save(
+                dir,
+                "best.safetensors",
+                meta(step, done, vec![("epoch_loss", mean.to_string())]),
+                &params,
+                None,
+            )?;
+        }
+        if done % p.checkpoint_every == 0 || done == p.epochs {
+            let finished = done == p.epochs;
+            let extra = vec![
+                ("best_loss", best.to_string()),
+                ("seconds", seconds.to_string()),
+                ("final_loss", last_loss.to_string()),
+                ("done", finished.to_string()),
+            ];
+            stage::save(dir, "last.safetensors", meta(step, done, extra), &params, Some(&opt_state))?;
+        }
+    }
+    bar.finish();
+    seconds_before += started.elapsed().as_secs_f64();
+    Ok(Outcome {
+        checkpoint: dir.join("last.safetensors"),
+        seconds: seconds_before,
+        steps: step,
+        final_loss: last_loss,
+    })
+}

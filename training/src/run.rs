@@ -1,0 +1,169 @@
+//! `afro run CONFIG`: demos -> pretraining -> policy -> evaluation for every task x method x seed of the
+//! config, then the report. Each stage resumes from its own checkpoint, and a finished stage is skipped, so
+//! rerunning the same command after a kill picks up where it stopped.
+//!
+//! Layout under `out`:
+//! - `demos/TASK.mcap` (shared by every method and seed),
+//! - `TASK/pretrain-afro/seedN/` (shared by every method with that pretraining),
+//! - `TASK/METHOD/seedN/` with `summary.json`, `policy/` and a `pretrain` link to the shared pretraining.
+
+use crate::config::{Pretraining, RunConfig};
+use crate::dataset::Demos;
+use crate::demos::DemoSettings;
+use anyhow::Context;
+use pyo3::Python;
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Demos of `task`: made once, then reused.
+pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Result<(PathBuf, f64)> {
+    let path = cfg.demos_path(task);
+    if path.exists() {
+        return Ok((path, 0.0));
+    }
+    let t = afro_envs::registry::find(task)?;
+    let d = &cfg.demos;
+    let settings = DemoSettings {
+        episodes: d.episodes,
+        seed: d.seed,
+        batch: d.batch.min(d.episodes),
+        points: d.points,
+        steps: d.steps,
+        min_success_steps: d.min_success_steps,
+        max_tries_per_episode: 10,
+    };
+    let s = crate::demos::collect(py, t, &settings, &path)?;
+    eprintln!("demos: {} ({} of {} candidates kept, {:.0} s)", path.display(), s.kept, s.candidates, s.seconds);
+    Ok((path, s.seconds))
+}
+
+/// A task's demos as the stages use them.
+pub struct TaskDemos {
+    pub task: String,
+    pub path: PathBuf,
+    pub demos: Demos,
+    /// Seconds spent making them in this run (0 when they existed).
+    pub seconds: f64,
+}
+
+impl TaskDemos {
+    pub fn load(task: &str, path: PathBuf, seconds: f64) -> anyhow::Result<TaskDemos> {
+        let demos = Demos::load(&path)?;
+        Ok(TaskDemos { task: task.to_string(), path, demos, seconds })
+    }
+}
+
+/// Pretraining of the task for `seed` (None for methods without pretraining): the checkpoint and seconds.
+pub fn ensure_pretrain(
+    py: Python<'_>,
+    cfg: &RunConfig,
+    data: &TaskDemos,
+    kind: Pretraining,
+    seed: u64,
+    quiet: bool,
+) -> anyhow::Result<Option<(PathBuf, f64)>> {
+    let (task, demos, demos_path) = (data.task.as_str(), &data.demos, data.path.as_path());
+    match kind {
+        Pretraining::None => Ok(None),
+        Pretraining::Afro => {
+            let dir = cfg.pretrain_dir(task, kind, seed);
+            let out = crate::pretrain::run(py, cfg, demos, demos_path, seed, &dir, quiet)
+                .with_context(|| format!("pretraining {task} (seed {seed}) in {}", dir.display()))?;
+            Ok(Some((out.checkpoint, out.seconds)))
+        }
+    }
+}
+
+/// One (task, method, seed): pretraining if the method has one, the policy with its evaluations, summary.json.
+pub fn run_one(
+    py: Python<'_>,
+    cfg: &RunConfig,
+    data: &TaskDemos,
+    method: &str,
+    seed: u64,
+    quiet: bool,
+) -> anyhow::Result<PathBuf> {
+    let (task, demos, demos_path) = (data.task.as_str(), &data.demos, data.path.as_path());
+    let m = cfg.method_config(method)?;
+    let run_dir = cfg.run_dir(task, method, seed);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let pre = ensure_pretrain(py, cfg, data, m.pretrain, seed, quiet)?;
+    let mut stages = BTreeMap::new();
+    stages.insert("demos", data.seconds);
+    if let Some((ck, secs)) = &pre {
+        stages.insert("pretrain", *secs);
+        link_pretrain(&run_dir, ck.parent().expect("checkpoint in a directory"))?;
+    }
+    let policy = crate::policy::run(
+        py,
+        cfg,
+        task,
+        &m,
+        demos,
+        demos_path,
+        pre.as_ref().map(|(p, _)| p.as_path()),
+        seed,
+        &run_dir.join("policy"),
+        quiet,
+    )
+    .with_context(|| format!("policy {task} / {method} (seed {seed})"))?;
+    stages.insert("policy", policy.seconds);
+    let features = run_dir.join("features.safetensors");
+    if !features.exists() {
+        crate::features::write(py, cfg.encoder(), demos, &policy.checkpoint, 1000, &features)
+            .with_context(|| format!("encoder features for {}", features.display()))?;
+    }
+    let difficulty = afro_envs::registry::find(task).map(|t| format!("{:?}", t.difficulty)).unwrap_or_default();
+    let summary = json!({
+        "task": task,
+        "difficulty": difficulty_label(&difficulty),
+        "method": method,
+        "seed": seed,
+        "stages": stages,
+        "evaluations": policy.evaluations,
+    });
+    crate::checkpoint::write_atomic(&run_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    Ok(run_dir)
+}
+
+/// "VeryHard" -> "Very hard", the paper's spelling.
+fn difficulty_label(debug: &str) -> String {
+    match debug {
+        "VeryHard" => "Very hard".into(),
+        other => other.into(),
+    }
+}
+
+/// `RUN_DIR/pretrain` -> the shared pretraining directory (relative, so the tree can be moved).
+fn link_pretrain(run_dir: &Path, pretrain_dir: &Path) -> anyhow::Result<()> {
+    let link = run_dir.join("pretrain");
+    let target = Path::new("..").join("..").join(
+        pretrain_dir
+            .strip_prefix(run_dir.parent().and_then(Path::parent).unwrap_or(Path::new("")))
+            .unwrap_or(pretrain_dir),
+    );
+    if std::fs::symlink_metadata(&link).is_ok() {
+        return Ok(());
+    }
+    #[cfg(unix)]
+    std::os::unix::fs::symlink(&target, &link).with_context(|| format!("linking {}", link.display()))?;
+    Ok(())
+}
+
+/// The whole sweep; returns the run directories.
+pub fn run_all(py: Python<'_>, cfg: &RunConfig, quiet: bool) -> anyhow::Result<Vec<PathBuf>> {
+    let mut dirs = vec![];
+    let total = cfg.tasks.len() * cfg.methods.len() * cfg.seeds.len();
+    for task in &cfg.tasks {
+        let (path, seconds) = ensure_demos(py, cfg, task)?;
+        let data = TaskDemos::load(task, path, seconds)?;
+        for seed in &cfg.seeds {
+            for method in &cfg.methods {
+                eprintln!("run {}/{total}: {task} / {method} / seed {seed}", dirs.len() + 1);
+                dirs.push(run_one(py, cfg, &data, method, *seed, quiet)?);
+            }
+        }
+    }
+    Ok(dirs)
+}

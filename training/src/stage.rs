@@ -1,0 +1,128 @@
+//! What the pretraining and policy stages share: the optimiser from the config, host batches onto the device,
+//! the progress bar, the step rng, and the checkpoint-or-resume decision.
+
+use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
+use crate::config::OptimConfig;
+use afro_dsl::{OptimizerSpec, ParamGroup, Schedule};
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+use std::path::Path;
+
+/// AdamW with warm-up then cosine decay to 0 over the stage's `total_steps`.
+pub fn optimizer(o: &OptimConfig, total_steps: u64, groups: Vec<ParamGroup>) -> OptimizerSpec {
+    OptimizerSpec {
+        name: "adamw".into(),
+        lr: o.lr,
+        b1: o.b1,
+        b2: o.b2,
+        eps: o.eps,
+        weight_decay: o.weight_decay,
+        schedule: Schedule::WarmupCosine {
+            warmup_steps: o.warmup_steps.min(total_steps.saturating_sub(1)),
+            decay_steps: total_steps.max(1),
+            end_value: 0.0,
+        },
+        clip_grad_norm: None,
+        groups,
+    }
+}
+
+/// A row-major f32 host buffer as a device array of `shape` (one copy to the host bytes, one to the device).
+pub fn device_array<'py>(py: Python<'py>, data: &[f32], shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
+    debug_assert_eq!(data.len(), shape.iter().product::<usize>());
+    let np = py.import("numpy")?;
+    let host = np.call_method1("frombuffer", (PyBytes::new(py, bytemuck::cast_slice(data)), "float32"))?;
+    py.import("jax")?.call_method1("device_put", (host.call_method1("reshape", (shape.to_vec(),))?,))
+}
+
+/// `fold_in(key(seed), step)`: the rng of one optimisation step, so a resumed run draws what it would have.
+pub fn step_rng<'py>(py: Python<'py>, seed: u64, step: u64) -> PyResult<Bound<'py, PyAny>> {
+    let random = py.import("jax.random")?;
+    let key = random.call_method1("key", (seed,))?;
+    random.call_method1("fold_in", (key, step))
+}
+
+pub fn progress(total: u64, what: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} [{{bar:30}}] {{pos}}/{{len}} steps {{msg}} {{elapsed}} ({{eta}} left)"
+        ))
+        .unwrap()
+        .progress_chars("=> "),
+    );
+    bar
+}
+
+/// Scalars of a metrics dict as f64.
+pub fn scalars(metrics: &Bound<'_, PyDict>) -> PyResult<Vec<(String, f64)>> {
+    metrics.iter().map(|(k, v)| Ok((k.extract::<String>()?, v.extract::<f64>()?))).collect()
+}
+
+/// Where a stage starts: fresh, from `last.safetensors`, or already finished.
+pub enum Start {
+    Fresh,
+    Resume(Box<Checkpoint>),
+    Done(Box<Checkpoint>),
+}
+
+/// Decides how a stage in `dir` starts. A checkpoint from another config is refused rather than mixed in.
+pub fn start(dir: &Path, kind: &str, config: &str) -> anyhow::Result<Start> {
+    let last = dir.join("last.safetensors");
+    if !last.exists() {
+        return Ok(Start::Fresh);
+    }
+    let ck = Checkpoint::load(&last)?;
+    if ck.meta.kind != kind {
+        bail!("{} is a `{}` checkpoint, expected `{kind}`", last.display(), ck.meta.kind);
+    }
+    if ck.meta.config != config {
+        bail!(
+            "{} was written with a different config; resume with the same config, or choose a new `out` (or delete \
+             the directory) to start over",
+            last.display()
+        );
+    }
+    Ok(if ck.meta.extra.get("done").map(String::as_str) == Some("true") {
+        Start::Done(Box::new(ck))
+    } else {
+        Start::Resume(Box::new(ck))
+    })
+}
+
+/// Saves parameters and optimiser state as `dir/NAME`.
+pub fn save(
+    dir: &Path,
+    name: &str,
+    meta: CheckpointMeta,
+    params: &Bound<'_, PyAny>,
+    opt_state: Option<&Bound<'_, PyAny>>,
+) -> anyhow::Result<()> {
+    let ck = Checkpoint {
+        meta,
+        params: checkpoint::params_from_py(params)?,
+        opt_state: match opt_state {
+            Some(s) => checkpoint::leaves_from_py(s)?,
+            None => vec![],
+        },
+    };
+    let path = dir.join(name);
+    ck.save(&path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The error for a loss that stopped being finite: where, and which checkpoint is the last good one.
+pub fn non_finite(dir: &Path, what: &str, loss: f64, step: u64, epoch: u64) -> anyhow::Error {
+    let last = dir.join("last.safetensors");
+    let good = match Checkpoint::load(&last) {
+        Ok(ck) => {
+            format!("the last good checkpoint is {} (step {}, epoch {})", last.display(), ck.meta.step, ck.meta.epoch)
+        }
+        Err(_) => "no checkpoint was written before it".to_string(),
+    };
+    anyhow::anyhow!("{what}: the loss became {loss} at step {step} (epoch {epoch}); stopped, {good}")
+}
