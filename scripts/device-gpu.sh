@@ -59,9 +59,10 @@ case $what in
       nvidia-smi --query-gpu=name,memory.total --format=csv
       python3 -m afro run configs/paper.toml --quiet -s "tasks=[\"$task\"]" -s out=\"$PWD/.device-runs\" "${@:3}"
     } 2>&1 | tee -a "$OUT/protocol-$task.txt"
-    # Everything but the checkpoints (the reference U-Net's are gigabytes).
+    # Everything but the checkpoints (the reference U-Net's are gigabytes), as one archive: the device's file
+    # return refuses deep folders.
     (cd .device-runs && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
-      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' \) -exec cp --parents {} "$OUT/" \;)
+      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
     ;;
   *)
     echo "usage: device-gpu.sh pack|receive|setup|bench|protocol TASK" >&2

@@ -5,6 +5,7 @@ use crate::cmd::with_python;
 use afro_training::config::RunConfig;
 use afro_training::run::TaskDemos;
 use anyhow::Context;
+use pyo3::types::PyAnyMethods;
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -60,6 +61,20 @@ impl StageArgs {
     }
 }
 
+/// Runs `f` with Python, after saying so when JAX found no accelerator (everything still works, slowly).
+fn with_backend<T>(f: impl FnOnce(pyo3::Python<'_>) -> anyhow::Result<T>) -> anyhow::Result<T> {
+    with_python(|py| {
+        let backend: String = py.import("jax")?.call_method0("default_backend")?.extract()?;
+        if backend == "cpu" {
+            eprintln!(
+                "warning: JAX found no accelerator and runs on the CPU: fine for configs/quickstart.toml, slow for \
+                 the paper protocol (`afro doctor` shows what was found)"
+            );
+        }
+        f(py)
+    })
+}
+
 /// Loads the task's demos, which `afro run` or `afro demos` must have written.
 fn demos_of(cfg: &RunConfig, task: &str) -> anyhow::Result<TaskDemos> {
     let path = cfg.demos_path(task);
@@ -76,7 +91,7 @@ pub fn run(a: ConfigArgs) -> anyhow::Result<()> {
     let cfg = a.load()?;
     std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating {}", cfg.out.display()))?;
     afro_training::checkpoint::write_atomic(&cfg.out.join("run.toml"), toml::to_string(&cfg)?.as_bytes())?;
-    let dirs = with_python(|py| afro_training::run::run_all(py, &cfg, a.quiet))?;
+    let dirs = with_backend(|py| afro_training::run::run_all(py, &cfg, a.quiet))?;
     let report_dir = cfg.out.join("report");
     afro_report::cli::run(report_args(&dirs, &report_dir))?;
     println!("report: {}", report_dir.join("report.md").display());
@@ -105,7 +120,7 @@ pub fn pretrain(a: StageArgs) -> anyhow::Result<()> {
         s.method
     );
     let data = demos_of(&s.cfg, &s.task)?;
-    with_python(|py| {
+    with_backend(|py| {
         let out = afro_training::run::ensure_pretrain(py, &s.cfg, &data, m.pretrain, s.seed, a.config.quiet)?
             .expect("pretraining method");
         println!("pretrained encoder: {} ({:.0} s)", out.0.display(), out.1);
@@ -116,7 +131,7 @@ pub fn pretrain(a: StageArgs) -> anyhow::Result<()> {
 pub fn train_policy(a: StageArgs) -> anyhow::Result<()> {
     let s = a.select()?;
     let data = demos_of(&s.cfg, &s.task)?;
-    with_python(|py| {
+    with_backend(|py| {
         let dir = afro_training::run::run_one(py, &s.cfg, &data, &s.method, s.seed, a.config.quiet)?;
         println!("policy: {}", dir.display());
         Ok(())
@@ -143,7 +158,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     afro_envs::registry::find(&a.task)?;
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "--episodes and --batch must be at least 1");
     anyhow::ensure!(a.checkpoint.exists(), "no checkpoint at {}", a.checkpoint.display());
-    with_python(|py| {
+    with_backend(|py| {
         let t0 = std::time::Instant::now();
         let r = afro_training::policy::evaluate_checkpoint(
             py,

@@ -160,19 +160,8 @@ pub fn run(
     let graph = policy_objective(&pc)?;
     let train = TrainStep::new(py, graph.clone(), "loss", &stage::optimizer(&p.optim, total, groups), opts)?;
     let init = Model::lower(py, graph, Some(&["loss"]), opts)?;
-    let act = Model::lower(py, policy_sampler(&pc)?, None, opts)?;
-    let evaluator = PolicyEvaluator::with_max_steps(
-        py,
-        task,
-        p.eval_batch,
-        pc.points,
-        pc.obs_steps,
-        pc.horizon,
-        p.action_steps,
-        p.eval_max_steps,
-    )
-    .map_err(describe)
-    .with_context(|| format!("building the evaluation environments of `{task}`"))?;
+    let acting = Acting::get(py, task, &pc, p.eval_batch, p.action_steps, p.eval_max_steps, opts)
+        .with_context(|| format!("building the evaluation environments of `{task}`"))?;
     let norms = norm_dict(py, &norm)?;
 
     let (mut params, mut opt_state, mut step, first_epoch, seconds_before) = match &start {
@@ -243,8 +232,9 @@ pub fn run(
         }
         bar.set_message(format!("evaluating {} episodes", p.eval_episodes));
         let t0 = Instant::now();
-        let result = evaluator
-            .evaluate(py, act.apply_fn.bind(py).as_any(), &params, norms.as_any(), p.eval_seed, p.eval_episodes)
+        let result = acting
+            .evaluator
+            .evaluate(py, acting.act.apply_fn.bind(py).as_any(), &params, norms.as_any(), p.eval_seed, p.eval_episodes)
             .map_err(describe)
             .context("policy evaluation")?;
         let successes = result.success.iter().filter(|s| **s).count();
@@ -287,6 +277,54 @@ pub fn run(
         seconds: seconds_before + started.elapsed().as_secs_f64(),
         checkpoint: dir.join("last.safetensors"),
     })
+}
+
+/// The acting graph and the evaluation environments of one task, kept for the process: methods whose policy
+/// networks have the same shape (AFRO's frozen encoder and DP3's trained one do) share one compiled rollout.
+struct Acting {
+    act: Model,
+    evaluator: PolicyEvaluator,
+}
+
+thread_local! {
+    static ACTING: std::cell::RefCell<std::collections::HashMap<String, std::rc::Rc<Acting>>> =
+        Default::default();
+}
+
+impl Acting {
+    fn get(
+        py: Python<'_>,
+        task: &str,
+        model: &PolicyConfig,
+        batch: usize,
+        action_steps: usize,
+        max_steps: Option<usize>,
+        opts: afro_lowering::LowerOptions,
+    ) -> anyhow::Result<std::rc::Rc<Acting>> {
+        // The acting graph never freezes anything, so the encoder mode is not part of its identity.
+        let shape = PolicyConfig { encoder_mode: EncoderMode::Frozen, ..model.clone() };
+        let key =
+            format!("{task}|{batch}|{action_steps}|{max_steps:?}|{:?}|{}", opts.compute, toml::to_string(&shape)?);
+        if let Some(a) = ACTING.with(|c| c.borrow().get(&key).cloned()) {
+            return Ok(a);
+        }
+        let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+        let act = Model::lower(py, policy_sampler(model)?, None, opts)?;
+        let evaluator = PolicyEvaluator::with_max_steps(
+            py,
+            task,
+            batch,
+            model.points,
+            model.obs_steps,
+            model.horizon,
+            action_steps,
+            max_steps,
+        )
+        .map_err(describe)?;
+        let a = std::rc::Rc::new(Acting { act, evaluator });
+        ACTING.with(|c| c.borrow_mut().insert(key, a.clone()));
+        Ok(a)
+    }
 }
 
 fn seconds_of(start: &Start) -> f64 {
@@ -346,21 +384,11 @@ pub fn evaluate_checkpoint(
     let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer)
         .with_context(|| format!("{}: the stored normaliser", path.display()))?;
     let opts = afro_lowering::LowerOptions { compute: afro_dsl::DType::parse(compute).context("compute dtype")? };
-    let act = Model::lower(py, policy_sampler(&model)?, None, opts)?;
     let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?;
-    let evaluator = PolicyEvaluator::with_max_steps(
-        py,
-        task,
-        batch,
-        model.points,
-        model.obs_steps,
-        model.horizon,
-        stage.action_steps,
-        stage.eval_max_steps,
-    )
-    .map_err(describe)?;
+    let acting = Acting::get(py, task, &model, batch, stage.action_steps, stage.eval_max_steps, opts)?;
     let norms = norm_dict(py, &norm)?;
-    evaluator
-        .evaluate(py, act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
+    acting
+        .evaluator
+        .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
         .map_err(describe)
 }
