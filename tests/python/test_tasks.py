@@ -379,3 +379,23 @@ def _check_warp_contact_sensors(env, task: str) -> None:
     np.testing.assert_allclose(np.asarray(mjx_obs), obs, atol=1e-3)
     assert bool(o.task.success(env.scene, mjx_obs, d, info)), f"{task}: success false on warp data"
     mw.close()
+
+
+@pytest.mark.parametrize("task", ["stick-pull", "stick-push", "coffee-pull"])
+def test_reset_velocities_follow_metaworld(task):
+    """These resets zero only some velocities after the hand reset (metaworld's literal qvel slices, which for
+    stick-* leave the thermos sliding in x and for coffee-pull hit arm joints): the episode starts with the
+    template's velocities minus the Reset's zero_qvel, which must be metaworld's qvel after its reset."""
+    o = ours(task)
+    tmpl = mwe.hand_reset_template(o.m, o.task)
+    for seed in PARITY_SEEDS:
+        with _quiet():
+            env = make_env(task, seed)
+            env.reset()
+        r = o.task.reset.place(o.scene, jnp.asarray(env._last_rand_vec), jnp.asarray(o.qpos0),
+                               jnp.asarray(o.mocap_pos0))
+        assert r.zero_qvel, f"{task}: the reset zeroes no velocities"
+        qvel = tmpl.qvel.copy()
+        qvel[list(r.zero_qvel)] = 0.0
+        np.testing.assert_allclose(qvel, env.data.qvel, atol=1e-3, err_msg=f"{task} seed {seed} reset qvel")
+        env.close()
