@@ -44,20 +44,7 @@ pub struct PolicyEvaluator {
 }
 
 impl PolicyEvaluator {
-    /// An evaluator running the task's episode cap.
-    pub fn new(
-        py: Python<'_>,
-        task: &str,
-        batch: usize,
-        points: usize,
-        obs_steps: usize,
-        horizon: usize,
-        action_steps: usize,
-    ) -> PyResult<Self> {
-        Self::with_max_steps(py, task, batch, points, obs_steps, horizon, action_steps, None)
-    }
-
-    /// As [`PolicyEvaluator::new`], with episodes cut at `max_steps` env steps when given.
+    /// An evaluator whose episodes run `max_steps` env steps (None: the task's cap).
     #[allow(clippy::too_many_arguments)]
     pub fn with_max_steps(
         py: Python<'_>,
@@ -134,9 +121,7 @@ mod tests {
 
     /// End to end through the embedded interpreter: 3 episodes in batches of 2 (the second batch cut to one).
     /// Needs the project's venv with mujoco and metaworld, and compiles the MJX env (minutes on CPU): run with
-    /// `--ignored`. This crate's test binary has no libpython rpath (the `afro` binary's build.rs sets one), so
-    /// point the loader at PyO3's libpython: `LD_LIBRARY_PATH=$(python3.11 -c 'import sysconfig;
-    /// print(sysconfig.get_config_var("LIBDIR"))') cargo test -p afro-envs --lib -- --ignored`.
+    /// `--ignored` (`cargo test -p afro-envs --lib -- --ignored`; build.rs sets the libpython rpath).
     #[test]
     #[ignore]
     fn evaluates_a_partial_final_batch() {

@@ -166,9 +166,7 @@ pub fn run(
 
     let (mut params, mut opt_state, mut step, first_epoch, seconds_before) = match &start {
         Start::Resume(ck) => {
-            let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?.into_any();
-            let like = train.init_state(py, &params).map_err(describe)?;
-            let state = checkpoint::leaves_to_py(&like, &ck.opt_state).map_err(describe)?;
+            let (params, state) = stage::restore(py, &train, ck).map_err(describe)?;
             (params, state, ck.meta.step, ck.meta.epoch, seconds_of(&start))
         }
         _ => {

@@ -4,7 +4,7 @@
 //! Everything random is a function of (seed, epoch, step), so a killed run resumed from its checkpoint ends
 //! where an uninterrupted one does.
 
-use crate::checkpoint::{self, CheckpointMeta};
+use crate::checkpoint::CheckpointMeta;
 use crate::config::{PretrainConfig, RunConfig};
 use crate::dataset::Demos;
 use crate::metrics::MetricsLog;
@@ -96,9 +96,7 @@ pub fn run(
 
     let (mut params, mut opt_state, mut step, first_epoch, mut best, mut seconds_before) = match &start {
         Start::Resume(ck) => {
-            let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?.into_any();
-            let like = train.init_state(py, &params).map_err(describe)?;
-            let state = checkpoint::leaves_to_py(&like, &ck.opt_state).map_err(describe)?;
+            let (params, state) = stage::restore(py, &train, ck).map_err(describe)?;
             let best = ck.meta.extra.get("best_loss").and_then(|s| s.parse().ok()).unwrap_or(f64::INFINITY);
             let secs = ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0);
             (params, state, ck.meta.step, ck.meta.epoch, best, secs)

@@ -126,3 +126,15 @@ pub fn non_finite(dir: &Path, what: &str, loss: f64, step: u64, epoch: u64) -> a
     };
     anyhow::anyhow!("{what}: the loss became {loss} at step {step} (epoch {epoch}); stopped, {good}")
 }
+
+/// Parameters and optimiser state of a checkpoint on the device (the state's pytree shape from a fresh init).
+pub fn restore<'py>(
+    py: Python<'py>,
+    train: &afro_lowering::TrainStep,
+    ck: &Checkpoint,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let params = checkpoint::params_to_py(py, &ck.params)?.into_any();
+    let like = train.init_state(py, &params)?;
+    let state = checkpoint::leaves_to_py(&like, &ck.opt_state)?;
+    Ok((params, state))
+}
