@@ -61,7 +61,7 @@ fn write_demos(path: &Path, episodes: usize, frames: usize) {
 fn write_config(dir: &Path, epochs: u64, extra: &str) -> PathBuf {
     let cfg = format!(
         "out = \"{}\"\ntasks = [\"dial-turn\"]\nmethods = [\"afro\"]\nseeds = [3]\n\
-         [pretrain]\nepochs = {epochs}\nbatch = 4\nwindow = 5\nlog_every = 1\ncheckpoint_every = 1\n\
+         [demos]\nepisodes = 3\npoints = {POINTS}\n[pretrain]\nepochs = {epochs}\nbatch = 4\nwindow = 5\nlog_every = 1\ncheckpoint_every = 1\n\
          [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n{extra}",
         dir.join("out").display()
     );
@@ -84,6 +84,41 @@ fn losses(dir: &Path) -> Vec<(u64, f64)> {
         .collect()
 }
 
+/// Starts `afro ARGS`, kills it with SIGKILL once `checkpoint` holds an epoch in 1..epochs (a little after, so
+/// the next epoch has begun), and returns that epoch.
+fn kill_after_checkpoint(args: &[&str], checkpoint: &Path, epochs: u64) -> u64 {
+    let mut child = afro().args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let t0 = Instant::now();
+    let (mut killed_at, mut ended_early) = (None, None);
+    while t0.elapsed() < Duration::from_secs(900) {
+        if let Some(status) = child.try_wait().unwrap() {
+            ended_early = Some(status);
+            break;
+        }
+        if let Ok(ck) = Checkpoint::load(checkpoint) {
+            if (1..epochs).contains(&ck.meta.epoch) {
+                std::thread::sleep(Duration::from_millis(300));
+                killed_at = Some(ck.meta.epoch);
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill(); // SIGKILL
+    child.wait().unwrap();
+    assert!(ended_early.is_none(), "the run ended ({ended_early:?}) before it could be killed: make the epochs longer");
+    killed_at.expect("no checkpoint within 15 minutes")
+}
+
+fn assert_same_params(a: &Checkpoint, b: &Checkpoint) {
+    assert_eq!(a.params.len(), b.params.len());
+    for (name, t) in &a.params {
+        let (x, y) = (t.to_f32().unwrap(), b.params[name].to_f32().unwrap());
+        let worst = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        assert!(worst <= 1e-6, "`{name}` differs by {worst} after resume");
+    }
+}
+
 #[test]
 fn pretrain_killed_then_resumed_equals_an_uninterrupted_run() {
     let epochs = 4;
@@ -98,46 +133,15 @@ fn pretrain_killed_then_resumed_equals_an_uninterrupted_run() {
     // The same run, killed with SIGKILL once it has checkpointed an epoch but before it finished.
     let killed = scratch("killed");
     let cfg = write_config(&killed, epochs, "");
-    let mut child = afro()
-        .args(["pretrain", cfg.to_str().unwrap(), "--quiet"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let t0 = Instant::now();
-    let mut killed_at = None;
-    let mut ended_early = None;
-    while t0.elapsed() < Duration::from_secs(600) {
-        if let Some(status) = child.try_wait().unwrap() {
-            ended_early = Some(status);
-            break;
-        }
-        if let Ok(ck) = Checkpoint::load(&last_checkpoint(&killed)) {
-            if (1..epochs).contains(&ck.meta.epoch) {
-                // Let it get into the next epoch, past the checkpoint.
-                std::thread::sleep(Duration::from_millis(300));
-                killed_at = Some(ck.meta.epoch);
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let _ = child.kill(); // SIGKILL
-    child.wait().unwrap();
-    assert!(ended_early.is_none(), "the run ended ({ended_early:?}) before it could be killed: make the epochs longer");
-    let killed_at = killed_at.expect("no checkpoint within 10 minutes");
+    let killed_at =
+        kill_after_checkpoint(&["pretrain", cfg.to_str().unwrap(), "--quiet"], &last_checkpoint(&killed), epochs);
     let partial = Checkpoint::load(&last_checkpoint(&killed)).unwrap();
     assert!(partial.meta.epoch >= killed_at && partial.meta.epoch < epochs, "killed after the end?");
     let o = afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet"]).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let resumed = Checkpoint::load(&last_checkpoint(&killed)).unwrap();
     assert_eq!((resumed.meta.step, resumed.meta.epoch), (reference.meta.step, reference.meta.epoch));
-    assert_eq!(resumed.params.len(), reference.params.len());
-    for (name, t) in &reference.params {
-        let (a, b) = (t.to_f32().unwrap(), resumed.params[name].to_f32().unwrap());
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-        assert!(worst <= 1e-6, "`{name}` differs by {worst} after resume");
-    }
+    assert_same_params(&reference, &resumed);
     // The metrics file holds every step once, with the same losses.
     let (a, b) = (losses(&whole), losses(&killed));
     assert_eq!(a.iter().map(|s| s.0).collect::<Vec<_>>(), b.iter().map(|s| s.0).collect::<Vec<_>>());
@@ -166,7 +170,7 @@ fn a_diverging_loss_stops_with_its_step_and_the_last_good_checkpoint() {
         afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet", "-s", "pretrain.optim.lr=1e30"]).output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let t = text(&o);
-    assert!(t.contains("the loss became") && t.contains("at step"), "{t}");
+    assert!(t.contains("became") && t.contains("by step"), "{t}");
     assert!(t.contains("no checkpoint was written") || t.contains("last good checkpoint"), "{t}");
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -255,4 +259,46 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("success") && text(&o).contains("/2)"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
+    let epochs = 3;
+    let policy = "[method.small]\npretrain = \"none\"\nencoder = \"scratch\"\n[policy]\nepochs = 3\nbatch = 8\n\
+                  eval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\nlog_every = 1\n\
+                  [policy.model.unet]\ndown_dims = [16, 32]\n";
+    let dir_of = |d: &Path| d.join("out/dial-turn/small/seed3/policy");
+    let whole = scratch("policy-whole");
+    let cfg = write_config(&whole, 1, policy);
+    let args = |c: &Path| {
+        vec!["train-policy".to_string(), c.display().to_string(), "--method".into(), "small".into(), "--quiet".into()]
+    };
+    let o = afro().args(args(&cfg)).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let reference = Checkpoint::load(&dir_of(&whole).join("last.safetensors")).unwrap();
+    assert_eq!((reference.meta.epoch, reference.meta.extra["done"].as_str()), (epochs, "true"));
+
+    let killed = scratch("policy-killed");
+    let cfg = write_config(&killed, 1, policy);
+    let a = args(&cfg);
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    kill_after_checkpoint(&a, &dir_of(&killed).join("last.safetensors"), epochs);
+    let o = afro().args(&a).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let resumed = Checkpoint::load(&dir_of(&killed).join("last.safetensors")).unwrap();
+    assert_eq!(resumed.meta.step, reference.meta.step);
+    assert_same_params(&reference, &resumed);
+    // One evaluation record per epoch, with the same outcomes (fixed episode seeds, the step rng of each call).
+    let (x, y) = (
+        afro_training::policy::read_evaluations(&dir_of(&whole).join("eval.jsonl")).unwrap(),
+        afro_training::policy::read_evaluations(&dir_of(&killed).join("eval.jsonl")).unwrap(),
+    );
+    assert_eq!(
+        x.iter().map(|e| (e.epoch, e.successes)).collect::<Vec<_>>(),
+        y.iter().map(|e| (e.epoch, e.successes)).collect::<Vec<_>>()
+    );
+    assert_eq!(y.iter().map(|e| e.epoch).collect::<Vec<_>>(), vec![1, 2, 3]);
+    for d in [whole, killed] {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }

@@ -142,37 +142,39 @@ pub fn train_policy(a: StageArgs) -> anyhow::Result<()> {
 pub struct EvalArgs {
     /// A policy checkpoint (RUN_DIR/policy/best.safetensors or last.safetensors).
     pub checkpoint: PathBuf,
+    /// The task (default: the one the policy was trained on; another task is allowed, with a warning).
     #[arg(long)]
-    pub task: String,
-    #[arg(long, default_value_t = 50)]
-    pub episodes: usize,
-    /// Environments per batch.
-    #[arg(long, default_value_t = 50)]
-    pub batch: usize,
-    /// Seed of the evaluation episodes (the pipeline's default is 1000000).
-    #[arg(long, default_value_t = 1_000_000)]
-    pub seed: u64,
+    pub task: Option<String>,
+    /// Episodes (default: the training run's `policy.eval_episodes`).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Environments per batch (default: the run's `policy.eval_batch`).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Seed of the evaluation episodes (default: the run's `policy.eval_seed`, so the same episodes).
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
-    afro_envs::registry::find(&a.task)?;
-    anyhow::ensure!(a.episodes > 0 && a.batch > 0, "--episodes and --batch must be at least 1");
+    if let Some(t) = &a.task {
+        afro_envs::registry::find(t)?;
+    }
+    anyhow::ensure!(a.episodes != Some(0) && a.batch != Some(0), "--episodes and --batch must be at least 1");
     anyhow::ensure!(a.checkpoint.exists(), "no checkpoint at {}", a.checkpoint.display());
     with_backend(|py| {
         let t0 = std::time::Instant::now();
-        let r = afro_training::policy::evaluate_checkpoint(
-            py,
-            &a.checkpoint,
-            &a.task,
-            a.episodes,
-            a.batch.min(a.episodes),
-            a.seed,
-        )?;
+        let request = afro_training::policy::EvalRequest {
+            task: a.task.clone(),
+            episodes: a.episodes,
+            batch: a.batch,
+            seed: a.seed,
+        };
+        let (task, r) = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let n = r.success.iter().filter(|s| **s).count();
         println!(
-            "{}: {} success {:.1}% ({n}/{}) in {:.0} s",
+            "{}: {task} success {:.1}% ({n}/{}) in {:.0} s",
             a.checkpoint.display(),
-            a.task,
             100.0 * n as f64 / r.success.len() as f64,
             r.success.len(),
             t0.elapsed().as_secs_f64()

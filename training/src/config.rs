@@ -204,7 +204,21 @@ impl RunConfig {
             afro_envs::registry::find(t).map_err(|e| anyhow::anyhow!("tasks: {e}"))?;
         }
         for m in &self.methods {
-            self.method_config(m)?;
+            let c = self.method_config(m)?;
+            match (c.pretrain, c.encoder) {
+                (Pretraining::None, EncoderMode::Frozen | EncoderMode::Finetune) => bail!(
+                    "method `{m}`: encoder = \"{}\" needs a pretrained encoder, but pretrain = \"none\"",
+                    if c.encoder == EncoderMode::Frozen { "frozen" } else { "finetune" }
+                ),
+                (Pretraining::Afro, EncoderMode::Scratch) => bail!(
+                    "method `{m}`: encoder = \"scratch\" trains the encoder from its initialisation, so pretrain = \
+                     \"afro\" would be unused; use pretrain = \"none\" (or encoder = \"finetune\")"
+                ),
+                _ => {}
+            }
+        }
+        if self.policy.eval_max_steps == Some(0) {
+            bail!("policy.eval_max_steps must be at least 1 (leave it out for the task's cap)");
         }
         if !matches!(self.compute.as_str(), "f32" | "bf16") {
             bail!("compute = `{}`: expected \"f32\" or \"bf16\"", self.compute);

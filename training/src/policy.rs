@@ -26,12 +26,15 @@ use std::time::Instant;
 
 #[derive(Serialize)]
 struct Identity<'a> {
+    task: &'a str,
     seed: u64,
     compute: &'a str,
-    demos: &'a Path,
+    /// The demos' file name (not its path: a moved run directory still resumes).
+    demos: String,
     demo_frames: usize,
     method: &'a MethodConfig,
-    encoder_from: Option<&'a Path>,
+    /// The pretraining checkpoint's own identity and step (not its path): a retrained encoder is a new policy.
+    encoder_from: Option<String>,
     policy: &'a PolicyStageConfig,
     model: &'a PolicyConfig,
 }
@@ -123,16 +126,28 @@ pub fn run(
     let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let pc = model_config(cfg, demos, method.encoder);
-    if method.encoder != EncoderMode::Scratch && encoder_from.is_none() {
-        bail!("encoder mode {:?} needs a pretrained encoder", method.encoder);
+    match (method.encoder, encoder_from) {
+        (EncoderMode::Scratch, Some(_)) => bail!("encoder mode scratch does not start from a pretrained encoder"),
+        (EncoderMode::Frozen | EncoderMode::Finetune, None) => {
+            bail!("encoder mode {:?} needs a pretrained encoder", method.encoder)
+        }
+        _ => {}
     }
+    let encoder_identity = match encoder_from {
+        Some(path) => {
+            let ck = Checkpoint::load(path)?;
+            Some(format!("{}\nstep = {}\n", ck.meta.config, ck.meta.step))
+        }
+        None => None,
+    };
     let identity = toml::to_string(&Identity {
+        task,
         seed,
         compute: &cfg.compute,
-        demos: demos_path,
+        demos: crate::pretrain::file_name(demos_path),
         demo_frames: demos.frames(),
         method,
-        encoder_from,
+        encoder_from: encoder_identity,
         policy: p,
         model: &pc,
     })?;
@@ -183,7 +198,11 @@ pub fn run(
     let mut log = MetricsLog::open(&dir.join("metrics.jsonl"), "step", resumed.then_some(step))?;
     let mut eval_log = MetricsLog::open(&eval_path, "epoch", resumed.then_some(first_epoch))?;
     let mut evaluations = if resumed { read_evaluations(&eval_path)? } else { vec![] };
-    let mut best = evaluations.iter().map(|e| e.success_rate).fold(f64::NEG_INFINITY, f64::max);
+    let mut best = match &start {
+        Start::Resume(ck) => ck.meta.extra.get("best_success").and_then(|s| s.parse().ok()),
+        _ => None,
+    }
+    .unwrap_or_else(|| evaluations.iter().map(|e| e.success_rate).fold(f64::NEG_INFINITY, f64::max));
     let norm_json = serde_json::to_string(&norm)?;
     let bar = stage::progress(total, "policy", quiet);
     bar.set_position(step);
@@ -206,7 +225,7 @@ pub fn run(
             bar.inc(1);
             if step % p.log_every == 0 || step % steps_per_epoch == 0 {
                 let values = stage::scalars(&metrics).map_err(describe)?;
-                let loss = values.iter().find(|(k, _)| k == "loss").map(|(_, v)| *v).unwrap_or(f64::NAN);
+                let loss = stage::finite_loss(&values);
                 if !loss.is_finite() {
                     bar.abandon();
                     return Err(stage::non_finite(dir, "policy", loss, step, epoch));
@@ -266,7 +285,11 @@ pub fn run(
             stage::save(dir, "best.safetensors", meta(vec![("success_rate", best.to_string())]), &params, None)?;
         }
         evaluations.push(e);
-        let extra = vec![("seconds", seconds.to_string()), ("done", (done == p.epochs).to_string())];
+        let extra = vec![
+            ("seconds", seconds.to_string()),
+            ("best_success", best.to_string()),
+            ("done", (done == p.epochs).to_string()),
+        ];
         stage::save(dir, "last.safetensors", meta(extra), &params, Some(&opt_state))?;
     }
     bar.finish();
@@ -349,16 +372,22 @@ pub fn read_evaluations(path: &Path) -> anyhow::Result<Vec<Evaluation>> {
         .collect())
 }
 
-/// Evaluates a policy checkpoint (`last` or `best`) on `episodes` episodes of `task`; the network, the
-/// normaliser and the action protocol come from the checkpoint itself.
+/// What to evaluate; every `None` takes the value the policy was trained and evaluated with.
+#[derive(Clone, Debug, Default)]
+pub struct EvalRequest {
+    pub task: Option<String>,
+    pub episodes: Option<usize>,
+    pub batch: Option<usize>,
+    pub seed: Option<u64>,
+}
+
+/// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
+/// asked otherwise, the task and episodes come from the checkpoint itself. Returns the task and the result.
 pub fn evaluate_checkpoint(
     py: Python<'_>,
     path: &Path,
-    task: &str,
-    episodes: usize,
-    batch: usize,
-    seed: u64,
-) -> anyhow::Result<afro_envs::evaluate::EvalResult> {
+    request: &EvalRequest,
+) -> anyhow::Result<(String, afro_envs::evaluate::EvalResult)> {
     let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
     let ck = Checkpoint::load(path)?;
     if ck.meta.kind != "policy" {
@@ -379,14 +408,29 @@ pub fn evaluate_checkpoint(
         .try_into()
         .with_context(|| format!("{}: the stored policy settings", path.display()))?;
     let compute = identity.get("compute").and_then(|v| v.as_str()).unwrap_or("f32");
+    let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
+    let task = match (&request.task, &trained_on) {
+        (Some(t), Some(trained)) if t != trained => {
+            eprintln!("warning: {} was trained on `{trained}`, evaluating it on `{t}`", path.display());
+            t.clone()
+        }
+        (Some(t), _) => t.clone(),
+        (None, Some(trained)) => trained.clone(),
+        (None, None) => bail!("{} does not record its task: pass --task", path.display()),
+    };
+    let task = task.as_str();
+    let episodes = request.episodes.unwrap_or(stage.eval_episodes);
+    let batch = request.batch.unwrap_or(stage.eval_batch).min(episodes);
+    let seed = request.seed.unwrap_or(stage.eval_seed);
     let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer)
         .with_context(|| format!("{}: the stored normaliser", path.display()))?;
     let opts = afro_lowering::LowerOptions { compute: afro_dsl::DType::parse(compute).context("compute dtype")? };
     let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?;
     let acting = Acting::get(py, task, &model, batch, stage.action_steps, stage.eval_max_steps, opts)?;
     let norms = norm_dict(py, &norm)?;
-    acting
+    let result = acting
         .evaluator
         .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
-        .map_err(describe)
+        .map_err(describe)?;
+    Ok((task.to_string(), result))
 }

@@ -28,7 +28,8 @@ use std::time::Instant;
 struct Identity<'a> {
     seed: u64,
     compute: &'a str,
-    demos: &'a Path,
+    /// The demos' file name (not its path: a moved run directory still resumes).
+    demos: String,
     demo_frames: usize,
     pretrain: &'a PretrainConfig,
 }
@@ -44,6 +45,10 @@ pub struct Outcome {
 /// The objective as the pipeline runs it: the dataset's point count, everything else from the config.
 pub fn objective_config(cfg: &RunConfig, points: usize) -> AfroConfig {
     AfroConfig { points, ..cfg.pretrain.model.clone() }
+}
+
+pub fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
 pub fn compute_options(cfg: &RunConfig) -> LowerOptions {
@@ -67,7 +72,7 @@ pub fn run(
     let identity = toml::to_string(&Identity {
         seed,
         compute: &cfg.compute,
-        demos: demos_path,
+        demos: file_name(demos_path),
         demo_frames: demos.frames(),
         pretrain: p,
     })?;
@@ -150,7 +155,7 @@ pub fn run(
             let last_of_epoch = step % steps_per_epoch == 0;
             if step % p.log_every == 0 || last_of_epoch {
                 let values = stage::scalars(&metrics).map_err(describe)?;
-                let loss = values.iter().find(|(k, _)| k == "loss").map(|(_, v)| *v).unwrap_or(f64::NAN);
+                let loss = stage::finite_loss(&values);
                 if !loss.is_finite() {
                     bar.abandon();
                     return Err(stage::non_finite(dir, "pretrain", loss, step, epoch));

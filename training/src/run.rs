@@ -110,7 +110,7 @@ pub fn run_one(
     .with_context(|| format!("policy {task} / {method} (seed {seed})"))?;
     stages.insert("policy", policy.seconds);
     let features = run_dir.join("features.safetensors");
-    if !features.exists() {
+    if afro_report::features::Features::load(&features).is_err() {
         crate::features::write(py, cfg.encoder(), demos, &policy.checkpoint, 1000, &features)
             .with_context(|| format!("encoder features for {}", features.display()))?;
     }
@@ -151,6 +151,27 @@ fn link_pretrain(run_dir: &Path, pretrain_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Existing demos are reused only if they are what the config asks for.
+fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
+    let d = &cfg.demos;
+    let have = (data.demos.episodes.len(), data.demos.shape.points);
+    let mismatch = |what: String| {
+        anyhow::anyhow!("{} holds {what}; delete it to make new demos, or choose another `out`", data.path.display())
+    };
+    if have.0 != d.episodes {
+        return Err(mismatch(format!("{} episodes but demos.episodes = {}", have.0, d.episodes)));
+    }
+    if have.1 != d.points {
+        return Err(mismatch(format!("{}-point clouds but demos.points = {}", have.1, d.points)));
+    }
+    if let Some(steps) = d.steps {
+        if let Some(e) = data.demos.episodes.iter().find(|e| e.len() != steps) {
+            return Err(mismatch(format!("episodes of {} steps but demos.steps = {steps}", e.len())));
+        }
+    }
+    Ok(())
+}
+
 /// The whole sweep; returns the run directories.
 pub fn run_all(py: Python<'_>, cfg: &RunConfig, quiet: bool) -> anyhow::Result<Vec<PathBuf>> {
     let mut dirs = vec![];
@@ -158,6 +179,7 @@ pub fn run_all(py: Python<'_>, cfg: &RunConfig, quiet: bool) -> anyhow::Result<V
     for task in &cfg.tasks {
         let (path, seconds) = ensure_demos(py, cfg, task)?;
         let data = TaskDemos::load(task, path, seconds)?;
+        check_demos(cfg, &data)?;
         for seed in &cfg.seeds {
             for method in &cfg.methods {
                 eprintln!("run {}/{total}: {task} / {method} / seed {seed}", dirs.len() + 1);

@@ -73,6 +73,14 @@ pub enum Start {
 
 /// Decides how a stage in `dir` starts. A checkpoint from another config is refused rather than mixed in.
 pub fn start(dir: &Path, kind: &str, config: &str) -> anyhow::Result<Start> {
+    // Temporary files of a write that a kill interrupted (the reference policy's are gigabytes).
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().ends_with(".partial") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
     let last = dir.join("last.safetensors");
     if !last.exists() {
         return Ok(Start::Fresh);
@@ -115,6 +123,23 @@ pub fn save(
     ck.save(&path).with_context(|| format!("writing {}", path.display()))
 }
 
+/// The logged loss, or NaN when it or the step's gradient norm is not finite (an infinite gradient leaves the
+/// loss of that step finite but the updated parameters not).
+pub fn finite_loss(values: &[(String, f64)]) -> f64 {
+    let get = |name: &str| values.iter().find(|(k, _)| k == name).map(|(_, v)| *v);
+    match (get("loss"), get("grad_norm")) {
+        (Some(l), Some(g)) if !g.is_finite() => {
+            if l.is_finite() {
+                g
+            } else {
+                l
+            }
+        }
+        (Some(l), _) => l,
+        (None, _) => f64::NAN,
+    }
+}
+
 /// The error for a loss that stopped being finite: where, and which checkpoint is the last good one.
 pub fn non_finite(dir: &Path, what: &str, loss: f64, step: u64, epoch: u64) -> anyhow::Error {
     let last = dir.join("last.safetensors");
@@ -124,7 +149,10 @@ pub fn non_finite(dir: &Path, what: &str, loss: f64, step: u64, epoch: u64) -> a
         }
         Err(_) => "no checkpoint was written before it".to_string(),
     };
-    anyhow::anyhow!("{what}: the loss became {loss} at step {step} (epoch {epoch}); stopped, {good}")
+    anyhow::anyhow!(
+        "{what}: the loss (or its gradient) became {loss} by step {step} (epoch {epoch}; checked every log_every \
+         steps); stopped, {good}"
+    )
 }
 
 /// Parameters and optimiser state of a checkpoint on the device (the state's pytree shape from a fresh init).

@@ -118,10 +118,10 @@ class PolicyEvaluator:
         self.venv = VmapWrapper(self.env)
         s = self.env.scene
         self._ids = (s.body("hand"), s.site("rightEndEffector"), s.site("leftEndEffector"))
-        # Chunks: all but the last run `action_steps` steps and render the states the next call sees; the last
-        # one is cut at max_steps and renders nothing.
+        # Chunks of `action_steps` steps, each rendering the states the next call sees. All chunks are one scan, so
+        # the policy (for DP3: ten unrolled U-Net passes) is traced and compiled once; steps past max_steps in the
+        # last chunk run but count for nothing.
         self.calls = math.ceil(self.max_steps / action_steps)
-        self.last_chunk = self.max_steps - (self.calls - 1) * action_steps
         self._run = jax.jit(self._episodes, static_argnums=0)
 
     # -- pieces of the jitted function ------------------------------------------------------------------------
@@ -145,7 +145,8 @@ class PolicyEvaluator:
         state, hist, first, t = carry
         rec = {"action": action, "agent_pos": self.agent_pos(state.pipeline_state)} if self.record else {}
         state = self.venv.step(state, action)
-        first = jnp.where((first < 0) & (state.metrics["success"] > 0.5), t, first)
+        hit = (first < 0) & (state.metrics["success"] > 0.5) & (t < self.max_steps)
+        first = jnp.where(hit, t, first)
         if render:
             state, ob = self.observe(state)
             hist = jax.tree.map(lambda h, o: jnp.concatenate([h[:, 1:], o[:, None]], 1), hist, ob)
@@ -181,15 +182,12 @@ class PolicyEvaluator:
         hist = jax.tree.map(lambda o: jnp.repeat(o[:, None], self.obs_steps, 1), ob)
         first = jnp.full((self.batch,), -1, jnp.int32)
         carry = (state, hist, first, jnp.zeros((), jnp.int32))
-        recs = []
-        if self.calls > 1:
-            def body(c, call):
-                return self._chunk(act_fn, params, norm, pkey, c, call, self.action_steps, True)
+        def body(c, call):
+            return self._chunk(act_fn, params, norm, pkey, c, call, self.action_steps, True)
 
-            carry, r = jax.lax.scan(body, carry, jnp.arange(self.calls - 1))
-            recs.append(jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), r))  # [chunks * A, B, ...]
-        carry, r = self._chunk(act_fn, params, norm, pkey, carry, self.calls - 1, self.last_chunk, False)
-        recs.append(r)
+        carry, r = jax.lax.scan(body, carry, jnp.arange(self.calls))
+        # [chunks, A, B, ...] -> [steps, B, ...], cut at max_steps
+        recs = [jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[: self.max_steps], r)]
         first = carry[2]
         out = {"success": first >= 0, "first_success": first}
         if self.record:
