@@ -51,10 +51,8 @@ pub fn device_kind(py: pyo3::Python<'_>) -> pyo3::PyResult<String> {
     py.import("jax")?.call_method0("devices")?.get_item(0)?.getattr("device_kind")?.extract()
 }
 
-/// Writes `data` to `path` through a sibling temporary file and a rename, so `path` is whole or absent.
+/// Writes `data` to `path` so that `path` is whole or absent (temporary file, fsync, rename).
 pub fn write_atomic(path: &std::path::Path, data: &[u8]) -> anyhow::Result<()> {
     use anyhow::Context;
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, data).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))
+    afro_training::checkpoint::write_atomic(path, data).with_context(|| format!("cannot write {}", path.display()))
 }
