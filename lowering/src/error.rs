@@ -34,6 +34,11 @@ pub fn describe(py: Python<'_>, err: &PyErr) -> String {
     text
 }
 
+/// Turns a Python exception into an `anyhow` error carrying its text (for `map_err` in callers using anyhow).
+pub fn py_error(py: Python<'_>) -> impl Fn(PyErr) -> anyhow::Error + Copy + '_ {
+    move |e| anyhow::anyhow!(describe(py, &e))
+}
+
 impl LoweringError {
     pub fn from_py(py: Python<'_>, err: PyErr) -> LoweringError {
         LoweringError::Python(describe(py, &err))

@@ -40,10 +40,7 @@ pub fn with_python<T>(f: impl FnOnce(pyo3::Python<'_>) -> anyhow::Result<T>) -> 
     pyo3::Python::attach(f)
 }
 
-/// Turns a Python exception into an error carrying its message and traceback summary.
-pub fn py_error(py: pyo3::Python<'_>) -> impl Fn(pyo3::PyErr) -> anyhow::Error + Copy + '_ {
-    move |e| anyhow::anyhow!(afro_lowering::error::describe(py, &e))
-}
+pub use afro_lowering::error::py_error;
 
 /// What JAX calls its first device (for benchmark and report headers).
 pub fn device_kind(py: pyo3::Python<'_>) -> pyo3::PyResult<String> {

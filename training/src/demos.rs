@@ -37,7 +37,7 @@ fn accepted(b: &RolloutBatch, ep: usize, min_steps: usize) -> (bool, usize) {
 
 pub fn collect(py: Python<'_>, task: &afro_envs::Task, a: &DemoSettings, path: &Path) -> anyhow::Result<DemoSummary> {
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "demos: episodes and batch must be at least 1");
-    let describe = |e: pyo3::PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let describe = afro_lowering::error::py_error(py);
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }

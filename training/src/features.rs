@@ -24,7 +24,7 @@ pub fn write(
     max_frames: usize,
     out: &Path,
 ) -> anyhow::Result<()> {
-    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let describe = afro_lowering::error::py_error(py);
     let ck = Checkpoint::load(policy_checkpoint)?;
     let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer).context("the checkpoint's normaliser")?;
     let n_points = demos.shape.points;

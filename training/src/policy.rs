@@ -123,7 +123,7 @@ pub fn run(
     quiet: bool,
 ) -> anyhow::Result<Outcome> {
     let p = &cfg.policy;
-    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let describe = afro_lowering::error::py_error(py);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let pc = model_config(cfg, demos, method.encoder);
     match (method.encoder, encoder_from) {
@@ -329,7 +329,7 @@ impl Acting {
         if let Some(a) = ACTING.with(|c| c.borrow().get(&key).cloned()) {
             return Ok(a);
         }
-        let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+        let describe = afro_lowering::error::py_error(py);
         let act = Model::lower(py, policy_sampler(model)?, None, opts)?;
         let evaluator = PolicyEvaluator::with_max_steps(
             py,
@@ -388,7 +388,7 @@ pub fn evaluate_checkpoint(
     path: &Path,
     request: &EvalRequest,
 ) -> anyhow::Result<(String, afro_envs::evaluate::EvalResult)> {
-    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let describe = afro_lowering::error::py_error(py);
     let ck = Checkpoint::load(path)?;
     if ck.meta.kind != "policy" {
         bail!("{} is a `{}` checkpoint, not a policy", path.display(), ck.meta.kind);

@@ -67,7 +67,7 @@ pub fn run(
     quiet: bool,
 ) -> anyhow::Result<Outcome> {
     let p = &cfg.pretrain;
-    let describe = |e: PyErr| anyhow::anyhow!(afro_lowering::error::describe(py, &e));
+    let describe = afro_lowering::error::py_error(py);
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let identity = toml::to_string(&Identity {
         seed,
