@@ -126,27 +126,22 @@ impl Checkpoint {
         write_atomic(path, &bytes).map_err(io_err(path))
     }
 
+    /// The metadata alone: the file is memory-mapped, so only its header is read from disk.
+    pub fn read_meta(path: &Path) -> Result<CheckpointMeta, CheckpointError> {
+        let file = std::fs::File::open(path).map_err(io_err(path))?;
+        // SAFETY: checkpoints are replaced by rename, never written in place, so the mapping does not change.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(&map)
+            .map_err(|e| CheckpointError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
+        Ok(parse_meta(path, header.metadata().clone().unwrap_or_default())?.0)
+    }
+
     pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
         let bytes = std::fs::read(path).map_err(io_err(path))?;
         let format_err = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
         let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| format_err(e.to_string()))?;
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format_err(e.to_string()))?;
-        let mut meta = header.metadata().clone().unwrap_or_default();
-        if meta.get("format").map(String::as_str) != Some(FORMAT) {
-            return Err(format_err(format!("not an afro checkpoint (format metadata is not `{FORMAT}`)")));
-        }
-        let mut take =
-            |key: &'static str| meta.remove(key).ok_or(CheckpointError::MissingMeta { path: path.to_path_buf(), key });
-        let number = |key: &'static str, v: String| {
-            v.parse::<u64>().map_err(|_| format_err(format!("metadata `{key}` = `{v}` is not a number")))
-        };
-        let kind = take("kind")?;
-        let step = number("step", take("step")?)?;
-        let epoch = number("epoch", take("epoch")?)?;
-        let config = take("config")?;
-        let normalizer = take("normalizer")?;
-        let opt_leaves = number("opt_leaves", take("opt_leaves")?)? as usize;
-        meta.remove("format");
+        let (meta, opt_leaves) = parse_meta(path, header.metadata().clone().unwrap_or_default())?;
         let mut params = BTreeMap::new();
         let mut opt_state = vec![None; opt_leaves];
         for (name, view) in st.tensors() {
@@ -166,11 +161,39 @@ impl Checkpoint {
             .enumerate()
             .map(|(i, t)| t.ok_or_else(|| format_err(format!("optimiser leaf {i} is missing"))))
             .collect::<Result<_, _>>()?;
-        Ok(Checkpoint {
-            meta: CheckpointMeta { kind, step, epoch, config, normalizer, extra: meta.into_iter().collect() },
-            params,
-            opt_state,
-        })
+        Ok(Checkpoint { meta, params, opt_state })
+    }
+}
+
+/// The header's string map as [`CheckpointMeta`], and the number of optimiser leaves the file holds.
+fn parse_meta(
+    path: &Path,
+    mut meta: std::collections::HashMap<String, String>,
+) -> Result<(CheckpointMeta, usize), CheckpointError> {
+    let format_err = |reason: String| CheckpointError::Format { path: path.to_path_buf(), reason };
+    if meta.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(format_err(format!("not an afro checkpoint (format metadata is not `{FORMAT}`)")));
+    }
+    let mut take =
+        |key: &'static str| meta.remove(key).ok_or(CheckpointError::MissingMeta { path: path.to_path_buf(), key });
+    let number = |key: &'static str, v: String| {
+        v.parse::<u64>().map_err(|_| format_err(format!("metadata `{key}` = `{v}` is not a number")))
+    };
+    let kind = take("kind")?;
+    let step = number("step", take("step")?)?;
+    let epoch = number("epoch", take("epoch")?)?;
+    let config = take("config")?;
+    let normalizer = take("normalizer")?;
+    let opt_leaves = number("opt_leaves", take("opt_leaves")?)? as usize;
+    meta.remove("format");
+    let extra = meta.into_iter().collect();
+    Ok((CheckpointMeta { kind, step, epoch, config, normalizer, extra }, opt_leaves))
+}
+
+impl CheckpointMeta {
+    /// A numeric entry of `extra` (None when absent or not a number).
+    pub fn number(&self, key: &str) -> Option<f64> {
+        self.extra.get(key).and_then(|s| s.parse().ok())
     }
 }
 
@@ -298,6 +321,7 @@ mod tests {
         let ck = sample();
         ck.save(&path).unwrap();
         assert_eq!(Checkpoint::load(&path).unwrap(), ck);
+        assert_eq!(Checkpoint::read_meta(&path).unwrap(), ck.meta);
         // No temporary file is left beside it.
         let names: Vec<_> =
             std::fs::read_dir(path.parent().unwrap()).unwrap().map(|e| e.unwrap().file_name()).collect();
@@ -313,6 +337,8 @@ mod tests {
         let bytes = std::fs::read(&path).unwrap();
         std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
         let e = Checkpoint::load(&path).unwrap_err().to_string();
+        assert!(e.contains("last.safetensors") && e.contains("not a valid safetensors"), "{e}");
+        let e = Checkpoint::read_meta(&path).unwrap_err().to_string();
         assert!(e.contains("last.safetensors") && e.contains("not a valid safetensors"), "{e}");
         // A plain safetensors file without our metadata.
         let v = TensorView::new(Dtype::F32, vec![1], &[0u8; 4]).unwrap();

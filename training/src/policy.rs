@@ -135,8 +135,8 @@ pub fn run(
     }
     let encoder_identity = match encoder_from {
         Some(path) => {
-            let ck = Checkpoint::load(path)?;
-            Some(format!("{}\nstep = {}\n", ck.meta.config, ck.meta.step))
+            let meta = Checkpoint::read_meta(path)?;
+            Some(format!("{}\nstep = {}\n", meta.config, meta.step))
         }
         None => None,
     };
@@ -199,7 +199,7 @@ pub fn run(
     let mut eval_log = MetricsLog::open(&eval_path, "epoch", resumed.then_some(first_epoch))?;
     let mut evaluations = if resumed { read_evaluations(&eval_path)? } else { vec![] };
     let mut best = match &start {
-        Start::Resume(ck) => ck.meta.extra.get("best_success").and_then(|s| s.parse().ok()),
+        Start::Resume(ck) => ck.meta.number("best_success"),
         _ => None,
     }
     .unwrap_or_else(|| evaluations.iter().map(|e| e.success_rate).fold(f64::NEG_INFINITY, f64::max));
@@ -350,7 +350,8 @@ impl Acting {
 
 fn seconds_of(start: &Start) -> f64 {
     match start {
-        Start::Resume(ck) | Start::Done(ck) => ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0),
+        Start::Resume(ck) => ck.meta.number("seconds").unwrap_or(0.0),
+        Start::Done(meta) => meta.number("seconds").unwrap_or(0.0),
         Start::Fresh => 0.0,
     }
 }

@@ -78,10 +78,10 @@ pub fn run(
     })?;
     let started = Instant::now();
     let start = stage::start(dir, "pretrain", &identity)?;
-    if let Start::Done(ck) = &start {
-        let seconds = ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0);
-        let final_loss = ck.meta.extra.get("final_loss").and_then(|s| s.parse().ok()).unwrap_or(f64::NAN);
-        return Ok(Outcome { checkpoint: dir.join("last.safetensors"), seconds, steps: ck.meta.step, final_loss });
+    if let Start::Done(meta) = &start {
+        let seconds = meta.number("seconds").unwrap_or(0.0);
+        let final_loss = meta.number("final_loss").unwrap_or(f64::NAN);
+        return Ok(Outcome { checkpoint: dir.join("last.safetensors"), seconds, steps: meta.step, final_loss });
     }
 
     let norm = Normalizer::fit(demos, p.normalize_points)?;
@@ -102,8 +102,8 @@ pub fn run(
     let (mut params, mut opt_state, mut step, first_epoch, mut best, mut seconds_before) = match &start {
         Start::Resume(ck) => {
             let (params, state) = stage::restore(py, &train, ck).map_err(describe)?;
-            let best = ck.meta.extra.get("best_loss").and_then(|s| s.parse().ok()).unwrap_or(f64::INFINITY);
-            let secs = ck.meta.extra.get("seconds").and_then(|s| s.parse().ok()).unwrap_or(0.0);
+            let best = ck.meta.number("best_loss").unwrap_or(f64::INFINITY);
+            let secs = ck.meta.number("seconds").unwrap_or(0.0);
             (params, state, ck.meta.step, ck.meta.epoch, best, secs)
         }
         _ => {

@@ -64,11 +64,11 @@ pub fn scalars(metrics: &Bound<'_, PyDict>) -> PyResult<Vec<(String, f64)>> {
     metrics.iter().map(|(k, v)| Ok((k.extract::<String>()?, v.extract::<f64>()?))).collect()
 }
 
-/// Where a stage starts: fresh, from `last.safetensors`, or already finished.
+/// Where a stage starts: fresh, from `last.safetensors`, or already finished (only its metadata is read).
 pub enum Start {
     Fresh,
     Resume(Box<Checkpoint>),
-    Done(Box<Checkpoint>),
+    Done(Box<CheckpointMeta>),
 }
 
 /// Decides how a stage in `dir` starts. A checkpoint from another config is refused rather than mixed in.
@@ -85,21 +85,21 @@ pub fn start(dir: &Path, kind: &str, config: &str) -> anyhow::Result<Start> {
     if !last.exists() {
         return Ok(Start::Fresh);
     }
-    let ck = Checkpoint::load(&last)?;
-    if ck.meta.kind != kind {
-        bail!("{} is a `{}` checkpoint, expected `{kind}`", last.display(), ck.meta.kind);
+    let meta = Checkpoint::read_meta(&last)?;
+    if meta.kind != kind {
+        bail!("{} is a `{}` checkpoint, expected `{kind}`", last.display(), meta.kind);
     }
-    if ck.meta.config != config {
+    if meta.config != config {
         bail!(
             "{} was written with a different config; resume with the same config, or choose a new `out` (or delete \
              the directory) to start over",
             last.display()
         );
     }
-    Ok(if ck.meta.extra.get("done").map(String::as_str) == Some("true") {
-        Start::Done(Box::new(ck))
+    Ok(if meta.extra.get("done").map(String::as_str) == Some("true") {
+        Start::Done(Box::new(meta))
     } else {
-        Start::Resume(Box::new(ck))
+        Start::Resume(Box::new(Checkpoint::load(&last)?))
     })
 }
 
