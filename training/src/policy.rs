@@ -396,18 +396,13 @@ pub fn evaluate_checkpoint(
     }
     let identity: toml::Table = toml::from_str(&ck.meta.config)
         .with_context(|| format!("{}: the stored config is not TOML", path.display()))?;
-    let model: PolicyConfig = identity
-        .get("model")
-        .cloned()
-        .context("the stored config has no [model]")?
-        .try_into()
-        .with_context(|| format!("{}: the stored policy model config", path.display()))?;
-    let stage: PolicyStageConfig = identity
-        .get("policy")
-        .cloned()
-        .context("the stored config has no [policy]")?
-        .try_into()
-        .with_context(|| format!("{}: the stored policy settings", path.display()))?;
+    let stored = |key: &str| -> anyhow::Result<toml::Value> {
+        identity.get(key).cloned().with_context(|| format!("{}: the stored config has no [{key}]", path.display()))
+    };
+    let model: PolicyConfig =
+        stored("model")?.try_into().with_context(|| format!("{}: the stored policy model config", path.display()))?;
+    let stage: PolicyStageConfig =
+        stored("policy")?.try_into().with_context(|| format!("{}: the stored policy settings", path.display()))?;
     let compute = identity.get("compute").and_then(|v| v.as_str()).unwrap_or("f32");
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
     let task = match (&request.task, &trained_on) {
