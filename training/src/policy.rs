@@ -208,6 +208,7 @@ pub fn run(
     bar.set_position(step);
     let (mut window_start, mut window_steps) = (Instant::now(), 0u64);
     let shapes = sampler.shapes(p.batch);
+    let rngs = stage::StepRng::new(py, seed)?;
     for epoch in first_epoch..p.epochs {
         let mut batches = Prefetcher::new(sampler.clone(), p.batch, seed, epoch)?;
         while let Some(batch) = batches.next_batch()? {
@@ -216,7 +217,7 @@ pub fn run(
             inputs.set_item("agent_pos", stage::device_array(py, batch.agent_pos(), &shapes.agent_pos)?)?;
             inputs.set_item("action", stage::device_array(py, batch.action(), &shapes.action)?)?;
             batches.recycle(batch);
-            let rng = stage::step_rng(py, seed, step)?;
+            let rng = rngs.at(step)?;
             let (new_params, new_state, metrics) =
                 train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
             (params, opt_state) = (new_params, new_state);

@@ -133,6 +133,7 @@ pub fn run(
     let mut last_loss = f64::NAN;
     let mut window_start = Instant::now();
     let mut window_steps = 0u64;
+    let rngs = stage::StepRng::new(py, seed)?;
     for epoch in first_epoch..p.epochs {
         let momentum = model_cfg.ema.momentum(epoch as usize);
         let m = py.import("jax.numpy")?.call_method1("float32", (momentum,))?;
@@ -144,7 +145,7 @@ pub fn run(
             inputs.set_item("obs_t", stage::device_array(py, batch.obs_t(), &shape)?)?;
             inputs.set_item("obs_tk", stage::device_array(py, batch.obs_tk(), &shape)?)?;
             batches.recycle(batch);
-            let rng = stage::step_rng(py, seed, step)?;
+            let rng = rngs.at(step)?;
             let (new_params, new_state, metrics) =
                 train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
             params = ema.bind(py).call1((new_params, &m)).map_err(describe)?;

@@ -37,11 +37,22 @@ pub fn device_array<'py>(py: Python<'py>, data: &[f32], shape: &[usize]) -> PyRe
     py.import("jax")?.call_method1("device_put", (host.call_method1("reshape", (shape.to_vec(),))?,))
 }
 
-/// `fold_in(key(seed), step)`: the rng of one optimisation step, so a resumed run draws what it would have.
-pub fn step_rng<'py>(py: Python<'py>, seed: u64, step: u64) -> PyResult<Bound<'py, PyAny>> {
-    let random = py.import("jax.random")?;
-    let key = random.call_method1("key", (seed,))?;
-    random.call_method1("fold_in", (key, step))
+/// The rngs of a stage's optimisation steps: step `s` draws `fold_in(key(seed), s)`, so a resumed run draws
+/// what it would have. The base key is made once, not per step.
+pub struct StepRng<'py> {
+    fold_in: Bound<'py, PyAny>,
+    base: Bound<'py, PyAny>,
+}
+
+impl<'py> StepRng<'py> {
+    pub fn new(py: Python<'py>, seed: u64) -> PyResult<Self> {
+        let random = py.import("jax.random")?;
+        Ok(StepRng { base: random.call_method1("key", (seed,))?, fold_in: random.getattr("fold_in")? })
+    }
+
+    pub fn at(&self, step: u64) -> PyResult<Bound<'py, PyAny>> {
+        self.fold_in.call1((&self.base, step))
+    }
 }
 
 pub fn progress(total: u64, what: &str, quiet: bool) -> ProgressBar {
