@@ -34,7 +34,7 @@ case $what in
     for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i" && mv "$stage/xzpart0$i" ".device-p$i/"; done
     ls -la .device-p*
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
-    gr=$("$(target/debug/afro env-path)/bin/python" -c "import importlib.util as u; print(u.find_spec('gymnasium_robotics').submodule_search_locations[0])")
+    gr=$("$(env -u AFRO_HOME target/debug/afro env-path)/bin/python" -c "import importlib.util as u; print(u.find_spec('gymnasium_robotics').submodule_search_locations[0])")
     tar -C "$(dirname "$gr")" -cf - gymnasium_robotics/__init__.py gymnasium_robotics/envs/assets/adroit_hand \
       | xz -6 -T2 > .device/adroit-assets.tar.xz
     ls -la .device/adroit-assets.tar.xz
@@ -133,8 +133,57 @@ PY
     } 2>&1 | tee -a "$OUT/expert-$task.txt"
     mkdir -p "$OUT/$task" && cp "$ex/$task"/*.{safetensors,jsonl,png,svg,json,md,toml} "$OUT/$task/" 2>/dev/null
     ;;
+  experts-start)
+    # Several Adroit experts at once on the one GPU, each in its own process session (setsid), so they run on
+    # between calls while the machine is held: train for at most BUDGET seconds (saved at every PPO evaluation),
+    # then the 100-episode evaluation. JAX allocates on demand so the processes share the card.
+    # Follow with `experts-wait SECONDS` calls (each within 30 s of the last, or the machine goes back).
+    ex=$PWD/.device-experts
+    mkdir -p "$ex"
+    nvidia-smi --query-gpu=name,memory.total --format=csv
+    for task in "${@:2}"; do
+      resume=(); [ -f "$ex/$task/expert.safetensors" ] && resume=(--resume)
+      # Each process gets its own Warp kernel cache: two compiling the same kernels into one could race.
+      WARP_CACHE_PATH=$ex/warp-$task XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 \
+        setsid nohup python3 -m afro expert train --task "$task" --quiet --max-seconds "${BUDGET:-900}" "${resume[@]}" -s out=\"$ex\" \
+        > "$ex/$task.log" 2>&1 < /dev/null &
+      echo "started $task (pid $!)"
+    done
+    ;;
+  experts-wait)
+    # Waits up to $2 seconds (or until no expert process is left), then returns each task's log and run
+    # directory (one tar per task: $OUT takes 8 files).
+    ex=$PWD/.device-experts
+    end=$(( $(date +%s) + ${2:-500} ))
+    while [ "$(date +%s)" -lt "$end" ] && pgrep -f "afro expert train" > /dev/null; do sleep 5; done
+    pgrep -fa "afro expert train" | cut -c1-120 || echo "no expert process left"
+    nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
+    for log in "$ex"/*.log; do
+      task=$(basename "$log" .log)
+      echo "== $task"; tail -c 1500 "$log"; echo
+      python3 - "$ex/$task/curve.jsonl" <<'PY'
+import json, sys
+try:
+    rows = [json.loads(l) for l in open(sys.argv[1])]
+except OSError:
+    sys.exit()
+for r in rows:
+    print(f"step {r['step']:>10}  goal steps {r.get('eval/episode_goal_achieved', 0):7.2f}  "
+          f"return {r.get('eval/episode_reward', 0):9.1f}  sps {r.get('training/sps', 0):8.0f}  "
+          f"kl {r.get('training/kl_mean', 0):.3g}  wall {r.get('walltime', 0):6.0f}")
+PY
+      cp "$log" "$OUT/"
+      [ -d "$ex/$task" ] && tar -C "$ex" -cf "$OUT/$task.tar" "$task"
+    done
+    if [ -n "${CACHES:-}" ]; then
+      # The compiled Warp kernels and XLA executables, for a later machine to start warm (if under 16 MiB).
+      tar -C "$ex" -cJf "$OUT/warp-cache.tar.xz" $(cd "$ex" && ls -d warp-* 2>/dev/null) 2>/dev/null
+      tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null
+      ls -la "$OUT"
+    fi
+    ;;
   *)
-    echo "usage: device-gpu.sh pack|receive|setup|bench|parallel|realworld|protocol TASK|expert TASK" >&2
+    echo "usage: device-gpu.sh pack|receive|setup|bench|parallel|realworld|protocol TASK|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

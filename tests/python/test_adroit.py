@@ -220,3 +220,29 @@ def test_reset_draws_upstream_ranges(envs):
             assert np.all(np.abs(x[:2]) <= 1.0) and abs(x[2]) < 1e-5, x
         draws.append(x)
     assert np.ptp(np.array(draws), axis=0)[:2].min() > 0.02, "the draws vary"
+
+
+def test_door_approach_weight_changes_only_the_palm_handle_term():
+    """The training reward's shaping option (what `afro expert train` passes through suite.build): on the same
+    state, weights -0.1 and 0.1 differ by -0.2 |palm - handle| (the site distance read here from MuJoCo's own
+    forward pass); goal_achieved is the same. suite.build refuses unknown options and options for MetaWorld."""
+    from afro_envs import suite  # noqa: E402
+
+    dapg = suite.build("adroit-door", 1, points=0, reward_options={"door_approach_weight": -0.1}).env
+    plain = suite.build("adroit-door", 1, points=0).env
+    assert (dapg.door_approach_weight, plain.door_approach_weight) == (-0.1, 0.1)
+    m = dapg.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0 + 0.05  # a hand pose off the handle, the door slightly open
+    mujoco.mj_forward(m, d)
+    gap = np.linalg.norm(d.site("S_grasp").xpos - d.site("S_handle").xpos)
+    frame = m.body_mocapid[m.body(plain.task.movable_body).id]  # the door frame's pose, as MuJoCo has it
+    pos, quat = (jnp.asarray(v[frame], jnp.float32) for v in (d.mocap_pos, d.mocap_quat))
+    state = _reset_to(plain)(pos, quat, jnp.asarray(d.qpos, jnp.float32), jnp.zeros(m.nv, jnp.float32))
+    (r_dapg, g_dapg), (r_plain, g_plain) = dapg._reward(state.pipeline_state), plain._reward(state.pipeline_state)
+    np.testing.assert_allclose(float(r_dapg - r_plain), -0.2 * gap, atol=1e-5)
+    assert bool(g_dapg) == bool(g_plain)
+    with pytest.raises(KeyError, match="unknown reward options"):
+        suite.build("adroit-door", 1, points=0, reward_options={"palm_weight": 1.0})
+    with pytest.raises(ValueError, match="for Adroit tasks"):
+        suite.build("dial-turn", 1, points=0, reward_options={"door_approach_weight": -0.1})

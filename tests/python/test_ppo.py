@@ -81,6 +81,23 @@ def test_loaded_expert_acts_as_the_numpy_forward_pass_and_brax(tmp_path, trained
     np.testing.assert_allclose(np.asarray(jax.jit(expert)(jnp.asarray(obs[2]))), got[2], atol=1e-6)
 
 
+def test_the_observation_clip_is_stored_and_applied(tmp_path, trained_like):
+    """A file written with `observation_clip` acts on normalised observations clipped to it; one without the key
+    (written before clipping existed) acts unclipped. Observations 10 std out make the difference visible."""
+    _, params = trained_like
+    flat = ppo.flatten_params(params)
+    far = np.asarray(flat["normalizer/mean"] + 10.0 * flat["normalizer/std"] * np.array([1, -1, 1, -1, 1, 0, 0]),
+                     np.float32)[None]
+    clipped, plain = tmp_path / "clipped.safetensors", tmp_path / "plain.safetensors"
+    save(clipped, flat, observation_clip=1.5)
+    save(plain, flat)
+    got_clipped = np.asarray(ppo.load_expert(str(clipped))(jnp.asarray(far)))
+    got_plain = np.asarray(ppo.load_expert(str(plain))(jnp.asarray(far)))
+    np.testing.assert_allclose(got_clipped, numpy_action_of(flat, far, ACT, clip=1.5), atol=2e-5)
+    np.testing.assert_allclose(got_plain, numpy_action_of(flat, far, ACT), atol=2e-5)
+    assert np.abs(got_clipped - got_plain).max() > 1e-3
+
+
 def test_bad_expert_files_name_the_cause(tmp_path, trained_like):
     _, params = trained_like
     flat = ppo.flatten_params(params)
@@ -118,9 +135,12 @@ def test_the_collector_acts_with_the_expert_file(tmp_path):
     assert np.abs(rec["action"]).max() > 0.05  # the actions are not trivially zero
 
 
-def numpy_action_of(flat, obs, act):
-    """Normalise, the swish MLP, and the tanh-normal's mode: tanh of the location half of the output."""
+def numpy_action_of(flat, obs, act, clip=None):
+    """Normalise (then clip to [-clip, clip]), the swish MLP, and the tanh-normal's mode: tanh of the location half
+    of the output."""
     x = (obs - flat["normalizer/mean"]) / flat["normalizer/std"]
+    if clip is not None:
+        x = np.clip(x, -clip, clip)
     n = len([k for k in flat if k.startswith("policy/") and k.endswith("/kernel")])
     for i in range(n):
         x = x @ flat[f"policy/params/hidden_{i}/kernel"] + flat[f"policy/params/hidden_{i}/bias"]

@@ -81,6 +81,10 @@ pub struct PpoConfig {
     pub max_grad_norm: Option<f64>,
     #[serde(default = "yes")]
     pub normalize_observations: bool,
+    /// Normalised observations are clipped to [-c, c] (`inf`: not clipped). A feature that has not varied yet
+    /// has brax's floor std (1e-6), so unclipped its first change reaches the networks as ~1e6.
+    #[serde(default = "default_observation_clip")]
+    pub observation_clip: f64,
     /// PPO evaluations (and parameter saves) over the run, the first before training.
     pub num_evals: usize,
     pub num_eval_envs: usize,
@@ -143,6 +147,9 @@ fn one() -> f64 {
 fn default_clip() -> f64 {
     0.3
 }
+fn default_observation_clip() -> f64 {
+    5.0
+}
 fn default_gae() -> f64 {
     0.95
 }
@@ -203,6 +210,7 @@ impl ExpertConfig {
         for (name, v) in [("learning_rate", p.learning_rate), ("clipping_epsilon", p.clipping_epsilon)] {
             ensure!(v > 0.0 && v.is_finite(), "ppo.{name} must be positive");
         }
+        ensure!(p.observation_clip > 0.0, "ppo.observation_clip must be positive (`inf` for no clipping)");
         ensure!(p.entropy_cost >= 0.0 && p.reward_scaling > 0.0, "ppo.entropy_cost >= 0 and ppo.reward_scaling > 0");
         if let Some(g) = p.max_grad_norm {
             ensure!(g > 0.0, "ppo.max_grad_norm must be positive");
@@ -318,6 +326,7 @@ pub fn train(
     let info = json!({
         "task": cfg.task, "obs_size": obs_size, "action_size": action_size,
         "policy_hidden": cfg.ppo.policy_hidden, "value_hidden": cfg.ppo.value_hidden,
+        "observation_clip": clip_setting(cfg.ppo.observation_clip),
     })
     .to_string();
 
@@ -398,6 +407,11 @@ struct SaveState {
     saved_step: u64,
 }
 
+/// The clip as the Python side takes it: None for no clipping.
+fn clip_setting(clip: f64) -> Option<f64> {
+    clip.is_finite().then_some(clip)
+}
+
 fn ppo_settings<'py>(py: Python<'py>, p: &PpoConfig) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let v = serde_json::to_value(p).expect("the PPO config serialises");
@@ -411,6 +425,7 @@ fn ppo_settings<'py>(py: Python<'py>, p: &PpoConfig) -> PyResult<Bound<'py, PyDi
             other => unreachable!("PpoConfig has no {other:?} fields"),
         }
     }
+    d.set_item("observation_clip", clip_setting(p.observation_clip))?;
     Ok(d)
 }
 
@@ -589,6 +604,16 @@ mod tests {
         assert!(err("ppo.discounting=1.5").contains("discounting"));
         assert!(err("eval.target=2").contains("eval.target"));
         assert!(err("ppo.policy_hidden=[]").contains("policy_hidden"));
+        assert!(err("ppo.observation_clip=0").contains("observation_clip"));
+    }
+
+    #[test]
+    fn the_observation_clip_defaults_to_5_and_inf_turns_it_off() {
+        let c = ExpertConfig::parse(BASE, &[]).unwrap();
+        assert_eq!(clip_setting(c.ppo.observation_clip), Some(5.0));
+        let off = ExpertConfig::parse(BASE, &["ppo.observation_clip=inf".into()]).unwrap();
+        assert_eq!(clip_setting(off.ppo.observation_clip), None);
+        assert_ne!(c.fingerprint(), off.fingerprint());
     }
 
     #[test]

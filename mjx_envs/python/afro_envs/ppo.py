@@ -56,10 +56,17 @@ def _jax_compat() -> None:
         jax.device_put_replicated = device_put_replicated
 
 
-def make_networks(obs_size: int, action_size: int, policy_hidden, value_hidden):
-    """Brax's PPO networks with its running-statistics normaliser in front (as ppo.train builds them)."""
+def make_networks(obs_size: int, action_size: int, policy_hidden, value_hidden,
+                  observation_clip: float | None = None):
+    """Brax's PPO networks with its running-statistics normaliser in front (as ppo.train builds them).
+    `observation_clip`: normalised observations are clipped to [-clip, clip]. Without it, a feature that was
+    constant so far (the door's open flag, its latch and hinge before anything moved) has brax's floor std of
+    1e-6, and its first change reaches the networks as ~1e6: that blew the door's policy up (KL ~3e10)."""
+    normalize = running_statistics.normalize
+    if observation_clip is not None:
+        normalize = functools.partial(running_statistics.normalize, max_abs_value=float(observation_clip))
     return ppo_networks.make_ppo_networks(
-        obs_size, action_size, preprocess_observations_fn=running_statistics.normalize,
+        obs_size, action_size, preprocess_observations_fn=normalize,
         policy_hidden_layer_sizes=tuple(policy_hidden), value_hidden_layer_sizes=tuple(value_hidden))
 
 
@@ -107,12 +114,13 @@ class Expert:
     """A trained policy: `act(obs)` -> action in [-1, 1] (the mode of brax's tanh-normal: tanh of the mean),
     for one observation [obs_size] or a batch [B, obs_size]; jittable and vmappable."""
 
-    def __init__(self, flat: dict[str, np.ndarray], obs_size: int, action_size: int, policy_hidden, value_hidden=(8,)):
+    def __init__(self, flat: dict[str, np.ndarray], obs_size: int, action_size: int, policy_hidden, value_hidden=(8,),
+                 observation_clip: float | None = None):
         normalizer, policy, _ = unflatten_params(flat)
         if normalizer.mean.shape != (obs_size,):
             raise ValueError(f"expert normaliser is for observations of shape {normalizer.mean.shape}, the task's are "
                              f"({obs_size},)")
-        nets = make_networks(obs_size, action_size, policy_hidden, value_hidden)
+        nets = make_networks(obs_size, action_size, policy_hidden, value_hidden, observation_clip)
         self.obs_size, self.action_size = obs_size, action_size
         self._policy = ppo_networks.make_inference_fn(nets)((normalizer, policy), deterministic=True)
         probe, _ = self._policy(jnp.zeros((1, obs_size)), jax.random.key(0))
@@ -162,7 +170,9 @@ def load_expert(path: str) -> Expert:
         if k not in info:
             raise ValueError(f"{path}: expert metadata lacks `{k}`")
     flat = {k[len("params/"):]: v for k, v in tensors.items() if k.startswith("params/")}
-    return Expert(flat, int(info["obs_size"]), int(info["action_size"]), info["policy_hidden"])
+    # Files written before observation clipping existed have no `observation_clip`: their networks saw none.
+    return Expert(flat, int(info["obs_size"]), int(info["action_size"]), info["policy_hidden"],
+                  observation_clip=info.get("observation_clip"))
 
 
 class _TimeUp(Exception):
@@ -170,22 +180,20 @@ class _TimeUp(Exception):
 
 
 class Trainer:
-    """Brax PPO on one task's MJX environment. `settings`: PPO_KEYS plus `policy_hidden` / `value_hidden`."""
+    """Brax PPO on one task's MJX environment. `settings`: PPO_KEYS plus `policy_hidden` / `value_hidden` and
+    `observation_clip` (None: no clipping)."""
 
     def __init__(self, task: str, settings: dict[str, Any], impl: str = "warp", env_options: dict | None = None):
         """`env_options`: AdroitEnv keyword arguments for training (door_approach_weight: the reward shaping)."""
-        unknown = set(settings) - set(PPO_KEYS) - {"policy_hidden", "value_hidden"}
+        unknown = set(settings) - set(PPO_KEYS) - {"policy_hidden", "value_hidden", "observation_clip"}
         if unknown:
             raise KeyError(f"unknown PPO settings {sorted(unknown)}")
-        env_options = dict(env_options or {})
-        if set(env_options) - {"door_approach_weight"}:
-            raise KeyError(f"unknown env options {sorted(set(env_options) - {'door_approach_weight'})}")
         self.task = adroit_env.get(task)
         self.settings = dict(settings)
         n, n_eval = int(settings["num_envs"]), int(settings["num_eval_envs"])
         # MJX-Warp sizes its contact and constraint pools for the worlds stepped together: one env per batch size.
-        self.env = adroit_env.AdroitEnv(self.task, impl=impl, batch=n, **env_options)
-        self.eval_env = adroit_env.AdroitEnv(self.task, impl=impl, batch=n_eval, **env_options)
+        self.env = suite.build(task, n, points=0, impl=impl, reward_options=env_options).env
+        self.eval_env = suite.build(task, n_eval, points=0, impl=impl, reward_options=env_options).env
 
     def train(self, progress: Callable[[int, dict], None], save: Callable[[int, dict], None],
               restore: dict[str, np.ndarray] | None = None, steps_done: int = 0,
@@ -214,7 +222,8 @@ class Trainer:
             if max_seconds is not None and step and time.time() - start > max_seconds:
                 raise _TimeUp()
 
-        nets = functools.partial(make_networks, policy_hidden=s["policy_hidden"], value_hidden=s["value_hidden"])
+        nets = functools.partial(make_networks, policy_hidden=s["policy_hidden"], value_hidden=s["value_hidden"],
+                                 observation_clip=s.get("observation_clip"))
         kwargs = {k: s[k] for k in PPO_KEYS if k in s and k not in ("num_timesteps",)}
         remaining = int(s["num_timesteps"]) - int(steps_done)
         if remaining <= 0:

@@ -80,11 +80,15 @@ def episode_success(flags: jax.Array, rule: str) -> jax.Array:
     raise ValueError(f"unknown success rule `{rule}` (rules: {ANY}, {FINAL})")
 
 
-def build(task: str, batch: int, points: int = 512, impl: str = "warp") -> Suite:
-    """The task's environment for `batch` worlds with its default camera (none for points = 0)."""
+def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_options: dict | None = None) -> Suite:
+    """The task's environment for `batch` worlds with its default camera (none for points = 0).
+    `reward_options`: AdroitEnv's training-reward keywords (door_approach_weight); success never depends on them."""
     fam = family(task)
     camera = default_camera(task, points)
+    reward_options = dict(reward_options or {})
     if fam == METAWORLD:
+        if reward_options:
+            raise ValueError(f"task `{task}`: reward options {sorted(reward_options)} are for Adroit tasks")
         from .metaworld_env import FRAME_SKIP, MetaWorldEnv  # pylint: disable=import-outside-toplevel
 
         env = MetaWorldEnv(tasks.get(task), impl=impl, batch=batch, camera=camera)
@@ -96,7 +100,10 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp") -> Suite
 
         return Suite(task, fam, env, camera, float(env.mj_model.opt.timestep) * FRAME_SKIP, env.task.max_steps,
                      env.action_size, 9, ANY, agent_pos, "success")
-    env = adroit_env.AdroitEnv(task, impl=impl, batch=batch, camera=camera)
+    unknown = set(reward_options) - {"door_approach_weight"}
+    if unknown:
+        raise KeyError(f"unknown reward options {sorted(unknown)} (known: door_approach_weight)")
+    env = adroit_env.AdroitEnv(task, impl=impl, batch=batch, camera=camera, **reward_options)
     dt = float(env.mj_model.opt.timestep) * adroit_env.FRAME_SKIP * env.action_repeat
     # AdroitEnv.agent_pos reads one environment's qpos; only qpos is mapped (the Warp data has fields without a
     # per-world axis).
