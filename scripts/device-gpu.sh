@@ -136,7 +136,7 @@ PY
   experts-start)
     # Several Adroit experts at once on the one GPU, each in its own process session (setsid), so they run on
     # between calls while the machine is held: train for at most BUDGET seconds (saved at every PPO evaluation),
-    # then the 100-episode evaluation. JAX allocates on demand so the processes share the card.
+    # then the 100-episode evaluation (NO_EVAL=1 leaves it out: `afro expert eval` also runs on a CPU). JAX allocates on demand so the processes share the card.
     # Follow with `experts-wait SECONDS` calls (each within 30 s of the last, or the machine goes back).
     ex=$PWD/.device-experts
     mkdir -p "$ex"
@@ -145,8 +145,8 @@ PY
       resume=(); [ -f "$ex/$task/expert.safetensors" ] && resume=(--resume)
       # Each process gets its own Warp kernel cache: two compiling the same kernels into one could race.
       WARP_CACHE_PATH=$ex/warp-$task XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 \
-        setsid nohup python3 -m afro expert train --task "$task" --quiet --max-seconds "${BUDGET:-900}" "${resume[@]}" -s out=\"$ex\" \
-        > "$ex/$task.log" 2>&1 < /dev/null &
+        setsid nohup python3 -m afro expert train --task "$task" --quiet --max-seconds "${BUDGET:-900}" \
+        ${NO_EVAL:+--no-eval} "${resume[@]}" -s out=\"$ex\" > "$ex/$task.log" 2>&1 < /dev/null &
       echo "started $task (pid $!)"
     done
     ;;

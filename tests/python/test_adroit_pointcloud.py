@@ -4,7 +4,8 @@ on impl 'warp' on the CPU.
 - Cameras: door's added 'top' camera sits where the reference's scene puts it (pos (0, 0, 1.5), orientation
   Rz(3.14) from its euler), pen's vil_camera is moved to (0, -0.8, 0.8); C MuJoCo's camera pose is the check.
 - Depth against C MuJoCo: rays cast with mj_ray from the camera through pixel centres, on the native model and
-  data at the same state, hit at the depth MJX rendered.
+  data at the same state, hit at the depth MJX rendered; and MuJoCo's OpenGL renderer (the reference's, headless
+  through EGL) gives the same depth image, translucent geoms (the pen, its goal) included.
 - The crop: p_ref recomputed from the world points with the reference's formula (p_ref = T R0 p_cam + offset,
   written out here) is inside the box; every point is above the table; 512 points; the cloud has points on the
   hand and on the door handle / the pen; the ground the camera also sees is cut away.
@@ -215,6 +216,76 @@ def test_depth_matches_c_mujoco_rays(collected):
     assert hits > 100
     # Measured: door max 3.5e-6 m over 162 hits, pen 9.5e-7 m over 122 (float32 against float64).
     assert np.median(errs) < 1e-5 and errs.max() < 1e-3, errs
+
+
+_GL_DEPTH = """
+import sys
+import numpy as np, mujoco
+sys.path.insert(0, sys.argv[1])
+from afro_envs import adroit_env
+task, state = sys.argv[2], np.load(sys.argv[3])
+cam = adroit_env.camera_for(task, 512)
+m = adroit_env.load_model(adroit_env.get(task), cam)
+d = mujoco.MjData(m)
+d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = state["qpos"], state["mocap_pos"], state["mocap_quat"]
+mujoco.mj_forward(m, d)
+r = mujoco.Renderer(m, cam.height, cam.width)
+r.enable_depth_rendering()
+r.update_scene(d, camera=cam.name)
+np.save(sys.argv[4], r.render())
+"""
+
+
+def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
+    """The reference renders depth with MuJoCo's OpenGL renderer; ours comes from MJX-Warp's ray tracer. On the
+    same state (world 0) the two agree at nearly every pixel, and both see the translucent geoms: the pen (alpha
+    0.6) and its goal (alpha 0.3), which an OpenGL pass with depth writes off for transparency would have left
+    out. MuJoCo's renderer runs headless through EGL (MUJOCO_GL=egl; Mesa's software driver on a CPU machine) in
+    a subprocess, since the GL backend is chosen when mujoco is imported; without EGL the test is skipped."""
+    import os
+    import subprocess
+
+    task, c, _, state, depth, _ = collected
+    p = state.pipeline_state
+    np.savez(tmp_path / "state.npz", qpos=np.asarray(p.qpos[0]), mocap_pos=np.asarray(p.mocap_pos[0]),
+             mocap_quat=np.asarray(p.mocap_quat[0]))
+    script, out = tmp_path / "gl_depth.py", tmp_path / "gl.npy"
+    script.write_text(_GL_DEPTH)
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]), task,
+                          str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    if not out.exists():
+        pytest.skip(f"no OpenGL context through EGL here: {run.stderr.strip().splitlines()[-1:]}")
+    cam = c.camera
+    gl = np.load(out).astype(np.float64).reshape(-1)
+    ours = depth[0].astype(np.float64)
+    hit = ours > 0
+    # Where the ray tracer sees nothing, OpenGL has its far plane (vis.map.zfar x extent).
+    far = c.env.mj_model.vis.map.zfar * c.env.mj_model.stat.extent
+    if (~hit).any():
+        assert np.mean(np.abs(gl[~hit] - far) < 1e-3 * far) > 0.99
+    err = np.abs(gl[hit] - ours[hit])
+    print(f"{task}: {hit.sum()} of {ours.size} pixels hit; |OpenGL - Warp| median {np.median(err):.2e} m, "
+          f"{np.mean(err > 5e-3):.2%} off by > 5 mm")
+    # Measured at the reset: pen median 1.3e-7 m with 1 pixel off, door 5 pixels off (edges of the handle).
+    assert np.median(err) < 1e-4 and np.mean(err > 5e-3) < 0.01
+    # The translucent geoms, found by C MuJoCo's rays through the pixel centres, are in the OpenGL depth too.
+    m, d = c.env.mj_model, _native(c.env.mj_model, p, 0)
+    cid = m.camera(cam.name).id
+    t, rot = math.tan(math.radians(m.cam_fovy[cid]) / 2), d.cam_xmat[cid].reshape(3, 3)
+    seen = {}
+    for k in range(ours.size):
+        i, j = divmod(k, cam.width)
+        local = np.array([(2 * (j + 0.5) / cam.width - 1) * t * cam.width / cam.height,
+                          (1 - 2 * (i + 0.5) / cam.height) * t, -1.0])
+        g = np.zeros(1, np.int32)
+        x = mujoco.mj_ray(m, d, d.cam_xpos[cid], rot @ local, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, g)
+        if x >= 0 and m.geom_rgba[g[0], 3] < 1:
+            seen.setdefault(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g[0]), []).append(abs(gl[k] - x))
+    if task == "adroit-pen":
+        assert {"pen", "target"} <= set(seen), seen.keys()
+    for name, errs in seen.items():
+        assert np.median(errs) < 1e-3, (name, np.median(errs))
 
 
 def test_crop_keeps_what_is_above_the_table(collected):
