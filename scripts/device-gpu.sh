@@ -7,6 +7,8 @@
 #     carry .device-p1  -> device-gpu.sh receive
 #     carry .device-p2 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
 #     then device-gpu.sh bench | parallel | protocol TASK
+#     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
+#          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup)
 #   realworld needs only the wheel: carry .device (wheel + blocks.mcap) -> device-gpu.sh realworld
 set -uo pipefail
 OUT=${OUT:-/tmp/afro-out}
@@ -49,6 +51,11 @@ case $what in
     python3 -c "import tarfile, sys; tarfile.open('/tmp/site.tar.xz').extractall(sys.argv[1], filter='fully_trusted')" /tmp/unpack
     cp -r /tmp/unpack/site/. "$SITE/"
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
+    # Caches an earlier machine returned (`CACHES=1 ... experts-wait`): Warp's kernels (sm_90, for H100 and H200)
+    # and XLA's executables (used only where the device kind matches) save most of the first compile.
+    while read -r cache dir; do
+      if [ -f ".device/$cache.tar.xz" ]; then mkdir -p "$dir" && tar -C "$dir" -xJf ".device/$cache.tar.xz"; fi
+    done <<< $'warp-cache .device-experts\njax-cache .device-home'
     if [ -f .device/adroit-assets.tar.xz ]; then tar -C "$SITE" -xJf .device/adroit-assets.tar.xz; fi
     # brax's PPO imports ml_collections, which the device's Python lacks (pure Python; its PyYAML is there).
     for w in .device/ml_collections-*.whl; do [ -f "$w" ] && python3 -m pip install -q --no-deps --no-index --target "$SITE" "$w"; done
