@@ -98,6 +98,30 @@ def test_the_observation_clip_is_stored_and_applied(tmp_path, trained_like):
     assert np.abs(got_clipped - got_plain).max() > 1e-3
 
 
+def test_the_trainer_networks_clip_a_feature_that_never_varied():
+    """What blew the door's first PPO run up: a feature constant so far (the latch, before the hand touched it)
+    has brax's floor std 1e-6, so its first change normalises to ~1e6. The networks the Trainer hands to brax
+    see it clipped: a latch 1 mrad off acts exactly as one at the clip boundary (mean + 5 std), while networks
+    without the clip act differently."""
+    settings = dict(num_timesteps=8, num_envs=2, num_eval_envs=2, policy_hidden=[8], value_hidden=[8],
+                    observation_clip=5.0)
+    trainer = ppo.Trainer("adroit-door", settings)
+    nets = trainer.networks()
+    unclipped = ppo.make_networks(trainer.env.observation_size, trainer.env.action_size, [8], [8])
+    obs_size, latch = trainer.env.observation_size, 27
+    seen = np.array(2.0 + jax.random.normal(jax.random.key(1), (64, obs_size)), np.float32)
+    seen[:, latch] = 0.0  # never varied
+    norm = running_statistics.update(running_statistics.init_state(jnp.zeros((obs_size,), jnp.float32)),
+                                     jnp.asarray(seen))
+    assert float(norm.std[latch]) == pytest.approx(1e-6)
+    policy = nets.policy_network.init(jax.random.key(2))
+    moved, boundary = seen[:1].copy(), seen[:1].copy()
+    moved[0, latch], boundary[0, latch] = 1e-3, 5.0 * float(norm.std[latch])
+    out = lambda n, o: np.asarray(n.policy_network.apply(norm, policy, jnp.asarray(o)))  # noqa: E731
+    np.testing.assert_allclose(out(nets, moved), out(nets, boundary), atol=1e-6)
+    assert np.abs(out(unclipped, moved) - out(unclipped, boundary)).max() > 1e-2
+
+
 def test_bad_expert_files_name_the_cause(tmp_path, trained_like):
     _, params = trained_like
     flat = ppo.flatten_params(params)

@@ -195,6 +195,12 @@ class Trainer:
         self.env = suite.build(task, n, points=0, impl=impl, reward_options=env_options).env
         self.eval_env = suite.build(task, n_eval, points=0, impl=impl, reward_options=env_options).env
 
+    def networks(self):
+        """The networks brax trains (and `load_expert` rebuilds from the file's metadata)."""
+        s = self.settings
+        return make_networks(self.env.observation_size, self.env.action_size, s["policy_hidden"], s["value_hidden"],
+                             s.get("observation_clip"))
+
     def train(self, progress: Callable[[int, dict], None], save: Callable[[int, dict], None],
               restore: dict[str, np.ndarray] | None = None, steps_done: int = 0,
               max_seconds: float | None = None) -> bool:
@@ -222,8 +228,6 @@ class Trainer:
             if max_seconds is not None and step and time.time() - start > max_seconds:
                 raise _TimeUp()
 
-        nets = functools.partial(make_networks, policy_hidden=s["policy_hidden"], value_hidden=s["value_hidden"],
-                                 observation_clip=s.get("observation_clip"))
         kwargs = {k: s[k] for k in PPO_KEYS if k in s and k not in ("num_timesteps",)}
         remaining = int(s["num_timesteps"]) - int(steps_done)
         if remaining <= 0:
@@ -233,7 +237,7 @@ class Trainer:
         try:
             ppo_train.train(
                 self.env, num_timesteps=remaining, eval_env=self.eval_env, action_repeat=1,
-                network_factory=lambda obs, act, preprocess_observations_fn: nets(obs, act),
+                network_factory=lambda obs, act, preprocess_observations_fn: self.networks(),
                 progress_fn=on_progress, policy_params_fn=on_params, restore_params=restored, **kwargs)
         except _TimeUp:
             return False
