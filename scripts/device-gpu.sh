@@ -143,7 +143,8 @@ PY
   experts-start)
     # Several Adroit experts at once on the one GPU, each in its own process session (setsid), so they run on
     # between calls while the machine is held: train for at most BUDGET seconds (saved at every PPO evaluation),
-    # then the 100-episode evaluation (NO_EVAL=1 leaves it out: `afro expert eval` also runs on a CPU). JAX allocates on demand so the processes share the card.
+    # then the 100-episode evaluation (NO_EVAL=1 leaves it out: `afro expert eval` also runs on a CPU). JAX
+    # allocates on demand so the processes share the card.
     # Follow with `experts-wait SECONDS` calls (each within 30 s of the last, or the machine goes back).
     ex=$PWD/.device-experts
     mkdir -p "$ex"

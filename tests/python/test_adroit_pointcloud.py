@@ -184,26 +184,35 @@ def test_door_success_is_goal_achieved_of_the_replayed_steps(collected):
         np.testing.assert_allclose(out["reward"][:, t], np.asarray(state.reward), rtol=1e-5, atol=1e-5)
 
 
+def _pixel_ray(m, d, cam, i, j):
+    """C MuJoCo's (mj_ray distance, geom id) along the ray through pixel centre (i, j) of `cam`, in the
+    direction ((2 (j + 0.5) / W - 1) t a, (1 - 2 (i + 0.5) / H) t, -1) of the camera frame (t = tan(fovy / 2)):
+    with that unnormalised direction the distance is the planar depth. Geom groups 0-2, as MuJoCo renders."""
+    cid = m.camera(cam.name).id
+    t = math.tan(math.radians(m.cam_fovy[cid]) / 2)
+    local = np.array([(2 * (j + 0.5) / cam.width - 1) * t * cam.width / cam.height,
+                      (1 - 2 * (i + 0.5) / cam.height) * t, -1.0])
+    geom = np.zeros(1, np.int32)
+    x = mujoco.mj_ray(m, d, d.cam_xpos[cid], d.cam_xmat[cid].reshape(3, 3) @ local,
+                      np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, geom)
+    return x, int(geom[0])
+
+
 def test_depth_matches_c_mujoco_rays(collected):
     """Planar depth at pixel centres (i, j) along ((2 (j + 0.5) / W - 1) t a, (1 - 2 (i + 0.5) / H) t, -1) in the
     camera frame, t = tan(fovy / 2), equals C MuJoCo's mj_ray distance along that (unnormalised) direction."""
     task, c, _, state, depth, _ = collected
     m, cam = c.env.mj_model, c.camera
     cid = m.camera(cam.name).id
-    t = math.tan(math.radians(m.cam_fovy[cid]) / 2)
     rows = cols = np.linspace(2, cam.height - 3, 9).astype(int)
     errs, hits, misses = [], 0, 0
     for b in range(BATCH):
         d = _native(m, state.pipeline_state, b)
         np.testing.assert_allclose(np.asarray(state.pipeline_state.cam_xpos[b, cid]), d.cam_xpos[cid], atol=1e-5)
-        rot = d.cam_xmat[cid].reshape(3, 3)
         img = depth[b].reshape(cam.height, cam.width)
         for i in rows:
             for j in cols:
-                local = np.array([(2 * (j + 0.5) / cam.width - 1) * t * cam.width / cam.height,
-                                  (1 - 2 * (i + 0.5) / cam.height) * t, -1.0])
-                x = mujoco.mj_ray(m, d, d.cam_xpos[cid], rot @ local, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1,
-                                  np.zeros(1, np.int32))
+                x, _ = _pixel_ray(m, d, cam, i, j)
                 if x < 0:
                     misses += 1
                     assert img[i, j] == 0, f"pixel ({i}, {j}): MJX hit at {img[i, j]}, C MuJoCo's ray misses"
@@ -267,21 +276,15 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
     err = np.abs(gl[hit] - ours[hit])
     print(f"{task}: {hit.sum()} of {ours.size} pixels hit; |OpenGL - Warp| median {np.median(err):.2e} m, "
           f"{np.mean(err > 5e-3):.2%} off by > 5 mm")
-    # Measured at the reset: pen median 1.3e-7 m with 1 pixel off, door 5 pixels off (edges of the handle).
+    # Measured at the collector's reset: pen median 2.4e-7 m, 0.02 % of pixels off; door median 0, 0.06 % off.
     assert np.median(err) < 1e-4 and np.mean(err > 5e-3) < 0.01
     # The translucent geoms, found by C MuJoCo's rays through the pixel centres, are in the OpenGL depth too.
     m, d = c.env.mj_model, _native(c.env.mj_model, p, 0)
-    cid = m.camera(cam.name).id
-    t, rot = math.tan(math.radians(m.cam_fovy[cid]) / 2), d.cam_xmat[cid].reshape(3, 3)
     seen = {}
     for k in range(ours.size):
-        i, j = divmod(k, cam.width)
-        local = np.array([(2 * (j + 0.5) / cam.width - 1) * t * cam.width / cam.height,
-                          (1 - 2 * (i + 0.5) / cam.height) * t, -1.0])
-        g = np.zeros(1, np.int32)
-        x = mujoco.mj_ray(m, d, d.cam_xpos[cid], rot @ local, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, g)
-        if x >= 0 and m.geom_rgba[g[0], 3] < 1:
-            seen.setdefault(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g[0]), []).append(abs(gl[k] - x))
+        x, geom = _pixel_ray(m, d, cam, *divmod(k, cam.width))
+        if x >= 0 and m.geom_rgba[geom, 3] < 1:
+            seen.setdefault(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, geom), []).append(abs(gl[k] - x))
     if task == "adroit-pen":
         assert {"pen", "target"} <= set(seen), seen.keys()
     for name, errs in seen.items():
