@@ -40,6 +40,17 @@ case $what in
     tar -C "$(dirname "$gr")" -cf - gymnasium_robotics/__init__.py gymnasium_robotics/envs/assets/adroit_hand \
       | xz -6 -T2 > .device/adroit-assets.tar.xz
     ls -la .device/adroit-assets.tar.xz
+    # Warp's CUDA kernels of both Adroit tasks, compiled here for sm_90 (scripts/warp_aot.py): a fresh machine
+    # otherwise spends ~200 s compiling them. CUBIN and metadata only (sources and link inputs stay here).
+    py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"
+    for task in adroit-door adroit-pen; do
+      WARP_CACHE_PATH="$stage/aot/warp-$task" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "$task" 2>&1 \
+        | grep -v "^Module \|solver iterations\|To disable" | tail -2
+    done
+    find "$stage/aot" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete && rm -rf "$stage"/aot/*/*/lto
+    for d in "$stage"/aot/*/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done  # CPU builds
+    tar -C "$stage/aot" -cf - warp-adroit-door warp-adroit-pen | xz -9 -T2 > .device/warp-cache.tar.xz
+    ls -la .device/warp-cache.tar.xz
     ;;
   receive)
     ls -la .device-p* 2>&1
@@ -149,12 +160,14 @@ PY
     ex=$PWD/.device-experts
     mkdir -p "$ex"
     nvidia-smi --query-gpu=name,memory.total --format=csv
+    # SETS='ppo.num_evals=21 ...' adds config overrides (more evaluations save more often under a short BUDGET).
+    sets=(); for kv in ${SETS:-}; do sets+=(-s "$kv"); done
     for task in "${@:2}"; do
       resume=(); [ -f "$ex/$task/expert.safetensors" ] && resume=(--resume)
       # Each process gets its own Warp kernel cache: two compiling the same kernels into one could race.
       WARP_CACHE_PATH=$ex/warp-$task XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 \
         setsid nohup python3 -m afro expert train --task "$task" --quiet --max-seconds "${BUDGET:-900}" \
-        ${NO_EVAL:+--no-eval} "${resume[@]}" -s out=\"$ex\" > "$ex/$task.log" 2>&1 < /dev/null &
+        ${NO_EVAL:+--no-eval} "${resume[@]}" "${sets[@]}" -s out=\"$ex\" > "$ex/$task.log" 2>&1 < /dev/null &
       echo "started $task (pid $!)"
     done
     ;;
@@ -168,7 +181,8 @@ PY
     nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
     for log in "$ex"/*.log; do
       task=$(basename "$log" .log)
-      echo "== $task"; tail -c 1500 "$log"; echo
+      echo "== $task"; grep -v "^Module \|solver iterations\|To disable" "$log" | tail -c 1500; echo
+      echo "warp modules on cuda: $(grep -c "on device 'cuda.*(compiled)" "$log") compiled, $(grep -c "on device 'cuda.*(cached)" "$log") cached"
       python3 - "$ex/$task/curve.jsonl" <<'PY'
 import json, sys
 try:

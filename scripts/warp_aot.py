@@ -1,0 +1,75 @@
+"""Compiles the Warp CUDA kernels of Adroit tasks ahead of time, here, for a GPU machine to start warm.
+
+A fresh device machine spent ~200 s of its first PPO evaluation compiling MJX-Warp's kernels (the pen, started
+after the door on a warm cache, reached its first evaluation in 46 s). Warp's NVRTC compiles CUDA without a GPU,
+so this runs each task's environments on the CPU (which creates and launches every kernel module), records the
+block size each module is launched with on a GPU (256 unless a tiled launch names one), and compiles those
+variants for `--arch` into the kernel cache (WARP_CACHE_PATH). A module the GPU run names differently (another
+block size, a kernel only CUDA takes) is simply compiled there as before.
+
+    WARP_CACHE_PATH=DIR python scripts/warp_aot.py adroit-door --batches 128,4096 [--arch 90]
+
+`--arch 90` is sm_90 (H100 and H200). CUBIN, not PTX: the device's driver (CUDA 13.0) is older than Warp's
+toolkit (13.4), and Warp then loads CUBIN.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import warp as wp
+from warp._src import context as wpc
+
+from afro_envs import suite
+
+CUDA_DEFAULT_BLOCK = 256  # Warp's CUDA launch block size when a launch names none
+
+
+def record_launch_blocks() -> dict[str, set[int]]:
+    """Wraps wp.launch / wp.launch_tiled to note, per module, the block size a CUDA launch would use."""
+    blocks: dict[str, set[int]] = {}
+
+    def wrap(launch):
+        def recorded(kernel, *args, **kwargs):
+            bd = kwargs.get("block_dim")
+            blocks.setdefault(kernel.module.name, set()).add(bd if bd and bd > 0 else CUDA_DEFAULT_BLOCK)
+            return launch(kernel, *args, **kwargs)
+
+        return recorded
+
+    wp.launch, wp.launch_tiled = wrap(wp.launch), wrap(wp.launch_tiled)
+    return blocks
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("task")
+    ap.add_argument("--batches", default="128,4096", help="the batch sizes the GPU run builds (eval, training)")
+    ap.add_argument("--arch", type=int, default=90)
+    a = ap.parse_args()
+    blocks = record_launch_blocks()
+    start = time.time()
+    for b in (int(x) for x in a.batches.split(",")):
+        env = suite.build(a.task, b, points=0, impl="warp").env
+        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
+        state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
+        jax.block_until_ready(state.obs)
+    print(f"{a.task}: environments ran on the CPU in {time.time() - start:.0f} s", flush=True)
+    start, done = time.time(), 0
+    for module in list(wpc.user_modules.values()):
+        if not module.execs or not module.kernels:
+            continue  # never loaded here, or holds no kernel of its own (e.g. the FFI helpers)
+        for bd in sorted(blocks.get(module.name, {CUDA_DEFAULT_BLOCK})):
+            options = module.resolve_options(wp.config, block_dim=bd)
+            module.get_module_hash(bd)  # the identifier (cache directory) of this block-size variant
+            module._compile(None, None, None, output_arch=a.arch, use_ptx=False, options=options)  # pylint: disable=protected-access
+            done += 1
+    print(f"{a.task}: {done} module variants compiled for sm_{a.arch} in {time.time() - start:.0f} s "
+          f"into {wp.config.kernel_cache_dir}")
+
+
+if __name__ == "__main__":
+    main()
