@@ -16,7 +16,10 @@ toolkit (13.4), and Warp then loads CUBIN.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import time
+from typing import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -28,9 +31,11 @@ from afro_envs import suite
 CUDA_DEFAULT_BLOCK = 256  # Warp's CUDA launch block size when a launch names none
 
 
-def record_launch_blocks() -> dict[str, set[int]]:
-    """Wraps wp.launch / wp.launch_tiled to note, per module, the block size a CUDA launch would use."""
+@contextlib.contextmanager
+def recording_launch_blocks() -> Iterator[dict[str, set[int]]]:
+    """While open, wp.launch / wp.launch_tiled note per module the block size a CUDA launch would use."""
     blocks: dict[str, set[int]] = {}
+    originals = wp.launch, wp.launch_tiled
 
     def wrap(launch):
         def recorded(kernel, *args, **kwargs):
@@ -40,8 +45,28 @@ def record_launch_blocks() -> dict[str, set[int]]:
 
         return recorded
 
-    wp.launch, wp.launch_tiled = wrap(wp.launch), wrap(wp.launch_tiled)
-    return blocks
+    wp.launch, wp.launch_tiled = (wrap(f) for f in originals)
+    try:
+        yield blocks
+    finally:
+        wp.launch, wp.launch_tiled = originals
+
+
+def compile_for_cuda(blocks: dict[str, set[int]], arch: int, modules=None) -> list[str]:
+    """Compiles each loaded kernel module (or those of `modules`) for sm_`arch` at every block size `blocks`
+    names for it (256 if none), into Warp's kernel cache. Returns the CUBIN paths, which a CUDA device of that
+    arch loads instead of compiling."""
+    paths = []
+    for module in modules if modules is not None else list(wpc.user_modules.values()):
+        if not module.execs or not module.kernels:
+            continue  # never loaded here, or holds no kernel of its own (e.g. the FFI helpers)
+        for bd in sorted(blocks.get(module.name, {CUDA_DEFAULT_BLOCK})):
+            options = module.resolve_options(wp.config, block_dim=bd)
+            ident = module.get_module_identifier(bd)  # the cache directory of this block-size variant
+            module._compile(None, None, None, output_arch=arch, use_ptx=False, options=options)  # pylint: disable=protected-access
+            name = module._get_compile_output_name(None, arch, "", False, block_dim=bd)  # pylint: disable=protected-access
+            paths.append(os.path.join(wp.config.kernel_cache_dir, ident, name))
+    return paths
 
 
 def main() -> None:
@@ -50,24 +75,17 @@ def main() -> None:
     ap.add_argument("--batches", default="128,4096", help="the batch sizes the GPU run builds (eval, training)")
     ap.add_argument("--arch", type=int, default=90)
     a = ap.parse_args()
-    blocks = record_launch_blocks()
     start = time.time()
-    for b in (int(x) for x in a.batches.split(",")):
-        env = suite.build(a.task, b, points=0, impl="warp").env
-        state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
-        state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
-        jax.block_until_ready(state.obs)
+    with recording_launch_blocks() as blocks:
+        for b in (int(x) for x in a.batches.split(",")):
+            env = suite.build(a.task, b, points=0, impl="warp").env
+            state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
+            state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
+            jax.block_until_ready(state.obs)
     print(f"{a.task}: environments ran on the CPU in {time.time() - start:.0f} s", flush=True)
-    start, done = time.time(), 0
-    for module in list(wpc.user_modules.values()):
-        if not module.execs or not module.kernels:
-            continue  # never loaded here, or holds no kernel of its own (e.g. the FFI helpers)
-        for bd in sorted(blocks.get(module.name, {CUDA_DEFAULT_BLOCK})):
-            options = module.resolve_options(wp.config, block_dim=bd)
-            module.get_module_hash(bd)  # the identifier (cache directory) of this block-size variant
-            module._compile(None, None, None, output_arch=a.arch, use_ptx=False, options=options)  # pylint: disable=protected-access
-            done += 1
-    print(f"{a.task}: {done} module variants compiled for sm_{a.arch} in {time.time() - start:.0f} s "
+    start = time.time()
+    paths = compile_for_cuda(blocks, a.arch)
+    print(f"{a.task}: {len(paths)} module variants compiled for sm_{a.arch} in {time.time() - start:.0f} s "
           f"into {wp.config.kernel_cache_dir}")
 
 
