@@ -16,6 +16,8 @@ SITE=$PWD/.device-site
 what=${1:-}
 export PYTHONPATH=$SITE AFRO_HOME=$PWD/.device-home JAX_COMPILATION_CACHE_DIR=$PWD/.device-home/jax-cache
 mkdir -p "$OUT"
+# Warp's per-module load lines and MuJoCo-Warp's solver-iteration warnings, left out of the logs shown.
+WARP_NOISE='^Module \|solver iterations\|To disable'
 case $what in
   pack)
     set -e
@@ -36,16 +38,16 @@ case $what in
     for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i" && mv "$stage/xzpart0$i" ".device-p$i/"; done
     ls -la .device-p*
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
-    gr=$("$(env -u AFRO_HOME target/debug/afro env-path)/bin/python" -c "import importlib.util as u; print(u.find_spec('gymnasium_robotics').submodule_search_locations[0])")
+    py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"  # the project's venv (not the device's home)
+    gr=$("$py" -c "import importlib.util as u; print(u.find_spec('gymnasium_robotics').submodule_search_locations[0])")
     tar -C "$(dirname "$gr")" -cf - gymnasium_robotics/__init__.py gymnasium_robotics/envs/assets/adroit_hand \
       | xz -6 -T2 > .device/adroit-assets.tar.xz
     ls -la .device/adroit-assets.tar.xz
     # Warp's CUDA kernels of both Adroit tasks, compiled here for sm_90 (scripts/warp_aot.py): a fresh machine
     # otherwise spends ~200 s compiling them. CUBIN and metadata only (sources and link inputs stay here).
-    py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"
     for task in adroit-door adroit-pen; do
       WARP_CACHE_PATH="$stage/aot/warp-$task" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "$task" 2>&1 \
-        | grep -v "^Module \|solver iterations\|To disable" | tail -2
+        | grep -v "$WARP_NOISE" | tail -2
     done
     find "$stage/aot" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete && rm -rf "$stage"/aot/*/*/lto
     for d in "$stage"/aot/*/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done  # CPU builds
@@ -181,7 +183,7 @@ PY
     nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
     for log in "$ex"/*.log; do
       task=$(basename "$log" .log)
-      echo "== $task"; grep -v "^Module \|solver iterations\|To disable" "$log" | tail -c 1500; echo
+      echo "== $task"; grep -v "$WARP_NOISE" "$log" | tail -c 1500; echo
       echo "warp modules on cuda: $(grep -c "on device 'cuda.*(compiled)" "$log") compiled, $(grep -c "on device 'cuda.*(cached)" "$log") cached"
       python3 - "$ex/$task/curve.jsonl" <<'PY'
 import json, sys
