@@ -4,9 +4,9 @@
 #   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 58 MiB parts)
 #   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
 #     carry .device-p0  -> device-gpu.sh receive     (part 0 stays on the machine as an ignored path)
-#     carry .device-p1  -> device-gpu.sh receive
-#     carry .device-p2 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
-#     then device-gpu.sh bench | parallel | protocol TASK
+#     (MetaWorld jobs only: carry .device-p2 -> device-gpu.sh receive; Warp's CPU compiler and metaworld)
+#     carry .device-p1 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
+#     then device-gpu.sh bench | parallel | protocol TASK (these need .device-p2)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)
@@ -34,9 +34,19 @@ case $what in
     # Examples, tests and the studio web client are not needed to simulate or render.
     rm -rf "$stage/site/warp/examples" "$stage/site/warp/tests" "$stage/site/mujoco/mjx/test_data" \
       "$stage/site/mujoco/experimental/studio/web"
-    tar -C "$stage" -cf - site | xz -7 -T2 > "$stage/site.tar.xz"
-    split -b 58M -d "$stage/site.tar.xz" "$stage/xzpart"
-    for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i" && mv "$stage/xzpart0$i" ".device-p$i/"; done
+    # Two archives: the core (all the Adroit experts need: MuJoCo, MJX, Warp's CUDA library, brax) in two parts,
+    # so an expert session needs two carries, and the rest (Warp's CPU compiler, metaworld, MuJoCo's studio),
+    # which only the MetaWorld jobs need, as a third part.
+    (
+      cd "$stage"
+      extra=(site/warp/bin/warp-clang.so site/mujoco/experimental site/metaworld site/metaworld-*.dist-info)
+      tar -cf - "${extra[@]/#/--exclude=}" site | xz -7 -T2 > core.tar.xz
+      tar -cf - "${extra[@]}" | xz -7 -T2 > extra.tar.xz
+    )
+    split -b 58M -d "$stage/core.tar.xz" "$stage/xzpart"
+    [ ! -e "$stage/xzpart02" ] || { echo "the core archive needs more than two parts" >&2; exit 1; }
+    for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i"; done
+    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/ && mv "$stage/extra.tar.xz" .device-p2/
     ls -la .device-p*
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
     py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"  # the project's venv (not the device's home)
@@ -60,9 +70,12 @@ case $what in
     ;;
   setup)
     set -e
-    cat .device-p0/xzpart00 .device-p1/xzpart01 .device-p2/xzpart02 > /tmp/site.tar.xz
-    rm -rf "$SITE" && mkdir -p "$SITE"
-    python3 -c "import tarfile, sys; tarfile.open('/tmp/site.tar.xz').extractall(sys.argv[1], filter='fully_trusted')" /tmp/unpack
+    cat .device-p0/xzpart00 .device-p1/xzpart01 > /tmp/site.tar.xz
+    rm -rf "$SITE" /tmp/unpack && mkdir -p "$SITE"
+    unpack() { python3 -c "import tarfile, sys; tarfile.open(sys.argv[1]).extractall(sys.argv[2], filter='fully_trusted')" "$1" /tmp/unpack; }
+    unpack /tmp/site.tar.xz
+    # The MetaWorld part (carried with .device-p2) is optional: the Adroit experts run without it.
+    if [ -f .device-p2/extra.tar.xz ]; then unpack .device-p2/extra.tar.xz; else echo "no .device-p2: Adroit only"; fi
     cp -r /tmp/unpack/site/. "$SITE/"
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
     # Caches an earlier machine returned (`CACHES=1 ... experts-wait`): Warp's kernels (sm_90, for H100 and H200)
@@ -81,7 +94,8 @@ case $what in
     python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" .device/PyYAML-*.whl
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
-    python3 -c "import mujoco, mujoco.mjx, warp, brax, metaworld; print('mujoco', mujoco.__version__, 'warp', warp.__version__)"
+    python3 -c "import mujoco, mujoco.mjx, warp, brax; print('mujoco', mujoco.__version__, 'warp', warp.__version__)"
+    python3 -c "import warp; warp.init(); print('warp cuda:', warp.is_cuda_available(), 'cpu:', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
     ;;
   bench)
