@@ -94,8 +94,8 @@ case $what in
     python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" .device/PyYAML-*.whl
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
-    python3 -c "import mujoco, mujoco.mjx, warp, brax; print('mujoco', mujoco.__version__, 'warp', warp.__version__)"
-    python3 -c "import warp; warp.init(); print('warp cuda:', warp.is_cuda_available(), 'cpu:', warp.is_cpu_available())"
+    python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
+      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2):', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
     ;;
   bench)
