@@ -60,6 +60,9 @@ pub enum Command {
     TrainPolicy(cmd::pipeline::StageArgs),
     /// Evaluate a policy checkpoint on batched MJX episodes.
     Eval(cmd::pipeline::EvalArgs),
+    /// Linear probes of encoders (agent_pos, the next action chunk, the state change over k frames) against
+    /// random inits of the same architecture, on held-out demo episodes.
+    Probe(cmd::pipeline::ProbeArgs),
     /// Tables (markdown, CSV), plots, t-SNE and linear probes from run directories.
     Report(afro_report::cli::Args),
 }
@@ -97,6 +100,7 @@ pub fn run(argv: Vec<String>) -> i32 {
         Command::Pretrain(a) => cmd::pipeline::pretrain(a),
         Command::TrainPolicy(a) => cmd::pipeline::train_policy(a),
         Command::Eval(a) => cmd::pipeline::eval(a),
+        Command::Probe(a) => cmd::pipeline::probe(a),
         Command::Report(a) => afro_report::cli::run(a),
     };
     match result {

@@ -182,7 +182,13 @@ impl<'py> Call<'_, 'py> {
                 self.graph.name
             )));
         };
-        self.jx.random.bind(self.py).call_method1("fold_in", (rng, node as u64))
+        // The key is the op's rank among the graph's random ops, not its node index, so two graphs that draw the
+        // same numbers in the same order (AFRO's pair and window objectives) draw the same values.
+        let ordinal = self.graph.nodes[..node]
+            .iter()
+            .filter(|n| matches!(n.op, Op::RandomNormal { .. } | Op::RandomInt { .. } | Op::Dropout { .. }))
+            .count();
+        self.jx.random.bind(self.py).call_method1("fold_in", (rng, ordinal as u64))
     }
 
     /// Evaluates the planned outputs; returns a dict name -> array.

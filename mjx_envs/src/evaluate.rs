@@ -47,6 +47,28 @@ pub struct PolicyEvaluator {
     pub action_dim: usize,
 }
 
+/// Which steps' success signal counts toward an episode's success (MetaWorld's any-step rule; Adroit's
+/// final-step rule is not changed by it).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SuccessSteps {
+    /// Every executed step.
+    #[default]
+    Any,
+    /// The last `obs_steps` steps of each executed action chunk, the ones the reference's multi-step wrapper
+    /// reports.
+    ChunkTail,
+}
+
+impl SuccessSteps {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SuccessSteps::Any => "any",
+            SuccessSteps::ChunkTail => "chunk_tail",
+        }
+    }
+}
+
 /// What an evaluator runs: the task, the batch and the policy's observation/action protocol.
 #[derive(Clone, Debug)]
 pub struct EvalShape<'a> {
@@ -62,6 +84,7 @@ pub struct EvalShape<'a> {
     /// not checked).
     pub agent_pos_dim: Option<usize>,
     pub action_dim: Option<usize>,
+    pub success_steps: SuccessSteps,
 }
 
 impl PolicyEvaluator {
@@ -87,6 +110,7 @@ impl PolicyEvaluator {
             max_steps,
             agent_pos_dim: None,
             action_dim: None,
+            success_steps: SuccessSteps::Any,
         };
         Self::new(py, &shape, None)
     }
@@ -103,6 +127,7 @@ impl PolicyEvaluator {
         kw.set_item("max_steps", s.max_steps)?;
         kw.set_item("agent_pos_dim", s.agent_pos_dim)?;
         kw.set_item("action_dim", s.action_dim)?;
+        kw.set_item("success_steps", s.success_steps.as_str())?;
         kw.set_item("mesh", crate::rollout::rollout_mesh(py, mesh, s.points)?)?;
         let inner = m.getattr("PolicyEvaluator")?.call((s.task, s.batch), Some(&kw))?;
         let max_steps: usize = inner.getattr("max_steps")?.extract()?;

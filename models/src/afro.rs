@@ -43,19 +43,32 @@ pub enum TeacherInit {
     Independent,
 }
 
-/// The teacher's EMA momentum per epoch: m(e) = base + (end - base) min(e, epochs) / epochs, applied after
-/// every optimisation step (reference: 0.996 -> 1.0 over 300 epochs).
+/// When the teacher's EMA update runs relative to the optimiser step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EmaTiming {
+    /// After the step, from the updated student (BYOL's order).
+    #[default]
+    AfterStep,
+    /// Before the step, from the student the step starts from, so the step's targets already include it (the
+    /// reference code updates inside its loss computation).
+    BeforeStep,
+}
+
+/// The teacher's EMA momentum per epoch: m(e) = base + (end - base) min(e, epochs) / epochs, applied at every
+/// optimisation step (reference: 0.996 -> 1.0 over 300 epochs), before or after it (`timing`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EmaSchedule {
     pub base: f64,
     pub end: f64,
     pub epochs: usize,
+    pub timing: EmaTiming,
 }
 
 impl Default for EmaSchedule {
     fn default() -> Self {
-        EmaSchedule { base: 0.996, end: 1.0, epochs: 300 }
+        EmaSchedule { base: 0.996, end: 1.0, epochs: 300, timing: EmaTiming::AfterStep }
     }
 }
 
@@ -163,9 +176,9 @@ impl Nets<'_> {
         let fcfg = self.cfg.fdm.clone();
         let pred = match fcfg.kind {
             FdmKind::Dit => {
-                let batch = target.ty.dims[0].clone();
+                let samples = target.ty.dims[..target.ty.rank() - 1].to_vec();
                 let steps = self.cfg.diffusion_steps as i64;
-                let tau = b.scoped(name, |b| b.random_int(vec![batch.clone()], 0, steps))?;
+                let tau = b.scoped(name, |b| b.random_int(samples, 0, steps))?;
                 let noise = b.scoped(name, |b| b.random_normal(target.ty.dims.clone(), DType::F32))?;
                 let noisy = b.scoped(name, |b| add_noise(b, target, &noise, &tau, &self.abar))?;
                 self.shared(b, first, |b| fdm(b, "fdm", &noisy, &tau, cond, alpha, &fcfg))?
@@ -176,8 +189,22 @@ impl Nets<'_> {
                 self.shared(b, first, |b| transformer_fdm(b, "fdm", cond, alpha, &tcfg))?
             }
         };
+        // Collapse diagnostics: the spread of the prediction and of its teacher target, and (under VICReg) each
+        // unweighted term, so a run shows which part of the loss is stuck.
+        let short = if name == "forward" { "fwd" } else { "bwd" };
+        let pred_std = feature_std(b, &pred, &sample_names(target))?;
+        b.output(&format!("{short}_pred_std"), &pred_std)?;
+        let target_std = feature_std(b, target, &sample_names(target))?;
+        b.output(&format!("{short}_target_std"), &target_std)?;
         let loss = match self.cfg.loss {
-            PredictionLoss::Vicreg => vicreg(b, name, &pred, target, &self.cfg.vicreg)?.loss,
+            PredictionLoss::Vicreg => {
+                let terms = vicreg(b, name, &pred, target, &self.cfg.vicreg)?;
+                for (term, t) in [("inv", &terms.inv), ("var", &terms.var), ("cov", &terms.cov)] {
+                    let t = b.stop_gradient(t)?;
+                    b.output(&format!("{short}_{term}"), &t)?;
+                }
+                terms.loss
+            }
             PredictionLoss::Mse => b.scoped(name, |b| b.mse(&pred, target))?,
         };
         Ok((loss, pred))
@@ -192,12 +219,53 @@ pub fn feature_std(b: &mut ModelBuilder, z: &Tensor, samples: &[&str]) -> Result
     b.stop_gradient(&std)
 }
 
-/// The AFRO loss over frame pairs `obs_t, obs_tk [batch, points, xyz]`. Outputs `loss`, `loss_fwd`,
-/// (`loss_bwd`), and `feature_std` (mean per-dimension std of the online features, a collapse monitor).
-pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
+/// The names of every dimension of `z [samples.., z]` but the feature one.
+fn sample_names(z: &Tensor) -> Vec<&str> {
+    z.ty.dims[..z.ty.rank() - 1].iter().map(|d| d.name.as_str()).collect()
+}
+
+fn check(cfg: &AfroConfig) -> Result<()> {
     if cfg.diffusion_steps == 0 || cfg.interval == 0 {
         return Err(SpecError::Spec("afro: diffusion_steps and interval must be at least 1".into()));
     }
+    Ok(())
+}
+
+/// The loss and its monitors from online features `z_t, z_tk` and teacher features `zbar_t, zbar_tk` of the same
+/// pairs, all `[samples.., z]`.
+fn afro_terms(
+    b: &mut ModelBuilder,
+    cfg: &AfroConfig,
+    (z_t, z_tk): (&Tensor, &Tensor),
+    (zbar_t, zbar_tk): (&Tensor, &Tensor),
+) -> Result<()> {
+    let (zbar_t, zbar_tk) = (b.stop_gradient(zbar_t)?, b.stop_gradient(zbar_tk)?);
+    let mut nets = Nets { cfg, abar: squared_cosine_alphas_cumprod(cfg.diffusion_steps), uses: 0 };
+    let alpha = nets.latent_action(b, z_t, z_tk)?;
+    let (l_fwd, _) = nets.term(b, "forward", &zbar_tk, z_t, &alpha)?;
+    b.output("loss_fwd", &l_fwd)?;
+    let loss = if cfg.inverse_consistency {
+        let alpha_back = nets.latent_action(b, z_tk, z_t)?;
+        let (l_bwd, _) = nets.term(b, "backward", &zbar_t, z_tk, &alpha_back)?;
+        b.output("loss_bwd", &l_bwd)?;
+        b.add(&l_fwd, &l_bwd)?
+    } else {
+        l_fwd
+    };
+    let std = feature_std(b, z_t, &sample_names(z_t))?;
+    let teacher_std = feature_std(b, &zbar_t, &sample_names(&zbar_t))?;
+    b.output("loss", &loss)?;
+    b.output("feature_std", &std)?;
+    b.output("teacher_std", &teacher_std)?;
+    Ok(())
+}
+
+/// The AFRO loss over frame pairs `obs_t, obs_tk [batch, points, xyz]`. Outputs `loss`, `loss_fwd`,
+/// (`loss_bwd`), and the collapse monitors (each a mean per-dimension std over the batch, or a VICReg term):
+/// `feature_std` (online features), `teacher_std`, per term (`fwd`, `bwd`) `*_pred_std`, `*_target_std` and,
+/// under VICReg, the unweighted `*_inv`, `*_var`, `*_cov`.
+pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
+    check(cfg)?;
     let mut b = ModelBuilder::new("afro");
     b.example_dim("B", 32);
     let dims = vec![Dim::sym("batch", "B"), Dim::new("points", cfg.points), Dim::new("xyz", 3)];
@@ -208,22 +276,35 @@ pub fn afro_objective(cfg: &AfroConfig) -> Result<Graph> {
     let z_tk = b.reuse(|b| encode(b, ENCODER, &obs_tk, &cfg.encoder))?;
     let zbar_t = b.frozen(|b| encode(b, TARGET_ENCODER, &obs_t, &cfg.encoder))?;
     let zbar_tk = b.frozen(|b| b.reuse(|b| encode(b, TARGET_ENCODER, &obs_tk, &cfg.encoder)))?;
-    let (zbar_t, zbar_tk) = (b.stop_gradient(&zbar_t)?, b.stop_gradient(&zbar_tk)?);
+    afro_terms(&mut b, cfg, (&z_t, &z_tk), (&zbar_t, &zbar_tk))?;
+    b.finish()
+}
 
-    let mut nets = Nets { cfg, abar: squared_cosine_alphas_cumprod(cfg.diffusion_steps), uses: 0 };
-    let alpha = nets.latent_action(&mut b, &z_t, &z_tk)?;
-    let (l_fwd, _) = nets.term(&mut b, "forward", &zbar_tk, &z_t, &alpha)?;
-    b.output("loss_fwd", &l_fwd)?;
-    let loss = if cfg.inverse_consistency {
-        let alpha_back = nets.latent_action(&mut b, &z_tk, &z_t)?;
-        let (l_bwd, _) = nets.term(&mut b, "backward", &zbar_t, &z_tk, &alpha_back)?;
-        b.output("loss_bwd", &l_bwd)?;
-        b.add(&l_fwd, &l_bwd)?
-    } else {
-        l_fwd
+/// The same loss over whole windows, each frame encoded once by the student and once by the teacher (as the
+/// reference code does): `frames [windows, pairs + 1, points, xyz]` holds a window's frames 0, k, 2k, ...,
+/// and pair p is (frame p, frame p + 1). Equal to [`afro_objective`] on the pairs listed window by window,
+/// with half the encoder passes (`pairs + 1` frames instead of `2 pairs`).
+pub fn afro_window_objective(cfg: &AfroConfig, pairs: usize) -> Result<Graph> {
+    check(cfg)?;
+    if pairs == 0 {
+        return Err(SpecError::Spec("afro: a window needs at least one frame pair".into()));
+    }
+    let mut b = ModelBuilder::new("afro");
+    b.example_dim("B", 4);
+    let dims =
+        vec![Dim::sym("batch", "B"), Dim::new("frames", pairs + 1), Dim::new("points", cfg.points), Dim::new("xyz", 3)];
+    let frames = b.input_f32("frames", dims)?;
+    let z = encode(&mut b, ENCODER, &frames, &cfg.encoder)?;
+    let zbar = b.frozen(|b| encode(b, TARGET_ENCODER, &frames, &cfg.encoder))?;
+    // [batch, frames, z] -> the pairs' first and second frames, [batch, pair, z].
+    let pair_dims = |b: &mut ModelBuilder, x: &Tensor, start: usize| -> Result<Tensor> {
+        let s = b.slice(x, "frames", start, pairs)?;
+        let mut d = s.ty.dims.clone();
+        d[1] = Dim::new("pair", pairs);
+        b.reshape(&s, d)
     };
-    let std = feature_std(&mut b, &z_t, &["batch"])?;
-    b.output("loss", &loss)?;
-    b.output("feature_std", &std)?;
+    let (z_t, z_tk) = (pair_dims(&mut b, &z, 0)?, pair_dims(&mut b, &z, 1)?);
+    let (zbar_t, zbar_tk) = (pair_dims(&mut b, &zbar, 0)?, pair_dims(&mut b, &zbar, 1)?);
+    afro_terms(&mut b, cfg, (&z_t, &z_tk), (&zbar_t, &zbar_tk))?;
     b.finish()
 }

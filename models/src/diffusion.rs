@@ -26,11 +26,12 @@ pub fn add_noise(
     t: &Tensor,
     alphas_cumprod: &[f64],
 ) -> Result<Tensor> {
-    if t.ty.rank() != 1 || x0.ty.rank() < 1 || x0.ty.dims[0] != t.ty.dims[0] {
+    let r = t.ty.rank();
+    if r == 0 || x0.ty.rank() < r || x0.ty.dims[..r] != t.ty.dims[..] {
         return Err(SpecError::op(
             &b.path(),
             "add_noise",
-            format!("needs x0 [batch, ...] and t [batch], got {} and {}", x0.ty, t.ty),
+            format!("needs x0 [samples.., ...] and t [samples..], got {} and {}", x0.ty, t.ty),
         ));
     }
     let n = alphas_cumprod.len();
@@ -40,9 +41,9 @@ pub fn add_noise(
     let ta = b.constant(sqrt_ab, vec![step.clone()], DType::F32)?;
     let tb = b.constant(sqrt_1m, vec![step.clone()], DType::F32)?;
     let (a, s) = (b.gather(&ta, t, "diffusion_step")?, b.gather(&tb, t, "diffusion_step")?);
-    // [batch] -> [batch, 1, ...] so the coefficients broadcast over the sample.
-    let mut dims = vec![t.ty.dims[0].clone()];
-    dims.extend((1..x0.ty.rank()).map(|i| Dim::new(format!("one{i}"), 1)));
+    // [samples..] -> [samples.., 1, ...] so the coefficients broadcast over the sample.
+    let mut dims = t.ty.dims.clone();
+    dims.extend((r..x0.ty.rank()).map(|i| Dim::new(format!("one{i}"), 1)));
     let (a, s) = (b.reshape(&a, dims.clone())?, b.reshape(&s, dims)?);
     let xa = b.mul(x0, &a)?;
     let ns = b.mul(noise, &s)?;
@@ -69,6 +70,19 @@ pub enum SamplerKind {
     Ddpm,
 }
 
+/// DDIM's direction term: what multiplies sqrt(1 - alpha-bar_prev).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DdimUpdate {
+    /// The noise implied by x_t and the (clipped) predicted x0 (Song et al.; diffusers after its issue 1486).
+    #[default]
+    Textbook,
+    /// The raw model output, whatever it predicts (diffusers 0.11.1, which DP3 and AFRO pin: for 'sample'
+    /// prediction the direction term is the unclipped predicted x0; the published numbers come from it).
+    #[serde(rename = "diffusers_0_11")]
+    Diffusers011,
+}
+
 /// A diffusion sampler with diffusers' defaults as DP3 configures them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -80,6 +94,8 @@ pub struct SamplerConfig {
     pub prediction: Prediction,
     /// DDIM: the last step goes to alpha-bar = 1 (diffusers' `set_alpha_to_one`); DDPM always does.
     pub set_alpha_to_one: bool,
+    /// DDIM: the textbook update or diffusers 0.11.1's.
+    pub ddim_update: DdimUpdate,
 }
 
 impl Default for SamplerConfig {
@@ -91,6 +107,7 @@ impl Default for SamplerConfig {
             clip_sample: true,
             prediction: Prediction::Sample,
             set_alpha_to_one: true,
+            ddim_update: DdimUpdate::Textbook,
         }
     }
 }
@@ -151,10 +168,15 @@ pub fn sample(
         let x0 = predicted_sample(b, &x, &out, a_t, cfg)?;
         x = match cfg.kind {
             SamplerKind::Ddim => {
-                // eps implied by (x_t, x0), then step to t_prev with eta = 0.
-                let s = b.scale(&x0, -a_t.sqrt())?;
-                let num = b.add(&x, &s)?;
-                let eps = b.scale(&num, 1.0 / (1.0 - a_t).sqrt())?;
+                // eps implied by (x_t, x0) (or diffusers 0.11.1's raw output), then step to t_prev with eta = 0.
+                let eps = match cfg.ddim_update {
+                    DdimUpdate::Textbook => {
+                        let s = b.scale(&x0, -a_t.sqrt())?;
+                        let num = b.add(&x, &s)?;
+                        b.scale(&num, 1.0 / (1.0 - a_t).sqrt())?
+                    }
+                    DdimUpdate::Diffusers011 => out.clone(),
+                };
                 let xa = b.scale(&x0, a_prev.sqrt())?;
                 let ea = b.scale(&eps, (1.0 - a_prev).sqrt())?;
                 b.add(&xa, &ea)?

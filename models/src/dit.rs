@@ -60,16 +60,43 @@ pub fn block_graph(hidden: usize, heads: usize, tokens: usize) -> Result<Graph> 
     b.finish()
 }
 
+/// How the timestep embedder's two Linears start.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimestepInit {
+    /// normal(0.02) weights, zero bias (DiT's `initialize_weights`).
+    #[default]
+    Normal,
+    /// xavier-uniform weights, zero bias (AFRO's reference code: its blanket xavier init is not overridden).
+    Xavier,
+}
+
+impl TimestepInit {
+    fn linear(self) -> LinearInit {
+        match self {
+            TimestepInit::Normal => LinearInit::Normal { std: 0.02 },
+            TimestepInit::Xavier => LinearInit::Xavier,
+        }
+    }
+}
+
 /// DiT's timestep embedder: 256 sinusoidal frequencies exp(-ln(1e4) i/128) as [cos, sin], then
-/// Linear(256, H) - SiLU - Linear(H, H) with normal(0.02) weights.
-pub fn timestep_embedder(b: &mut ModelBuilder, name: &str, t: &Tensor, hidden: usize, freq: usize) -> Result<Tensor> {
+/// Linear(256, H) - SiLU - Linear(H, H), initialised by `init`.
+pub fn timestep_embedder(
+    b: &mut ModelBuilder,
+    name: &str,
+    t: &Tensor,
+    hidden: usize,
+    freq: usize,
+    init: TimestepInit,
+) -> Result<Tensor> {
     b.scoped(name, |b| {
         let t = if t.ty.dtype.is_float() { t.clone() } else { b.cast(t, DType::F32)? };
         let e = b.sinusoidal(&t, Dim::new("freq", freq), SinCosOrder::CosSin, 0)?;
         b.scoped("mlp", |b| {
-            let h = b.linear("0", &e, Dim::new("hidden", hidden), LinearInit::Normal { std: 0.02 }, true)?;
+            let h = b.linear("0", &e, Dim::new("hidden", hidden), init.linear(), true)?;
             let h = b.activation(Activation::Silu, &h)?;
-            b.linear("2", &h, Dim::new("hidden", hidden), LinearInit::Normal { std: 0.02 }, true)
+            b.linear("2", &h, Dim::new("hidden", hidden), init.linear(), true)
         })
     })
 }
@@ -93,13 +120,24 @@ pub struct FdmConfig {
     pub heads: usize,
     /// DiT: sinusoidal frequencies of the timestep embedding.
     pub freq: usize,
-    /// DiT: the output layer starts at zero (DiT's choice), so the first prediction is 0.
+    /// DiT: the output layer starts at zero (DiT's choice), so the first prediction is 0; `false` gives
+    /// xavier-uniform with zero bias (AFRO's reference code).
     pub zero_init_output: bool,
+    /// DiT: the timestep embedder's init (DiT's normal(0.02) or the reference code's xavier).
+    pub timestep_init: TimestepInit,
 }
 
 impl Default for FdmConfig {
     fn default() -> Self {
-        FdmConfig { kind: FdmKind::Dit, hidden: 256, depth: 4, heads: 4, freq: 256, zero_init_output: true }
+        FdmConfig {
+            kind: FdmKind::Dit,
+            hidden: 256,
+            depth: 4,
+            heads: 4,
+            freq: 256,
+            zero_init_output: true,
+            timestep_init: TimestepInit::Normal,
+        }
     }
 }
 
@@ -122,7 +160,7 @@ pub fn fdm(
         let x = b.linear("x_embedder", noisy, h.clone(), LinearInit::Xavier, true)?;
         let pos = b.param("pos_embed", vec![h.clone()], DType::F32, Init::Normal { std: 0.02 })?;
         let x = b.add(&x, &pos)?;
-        let t = timestep_embedder(b, "t_embedder", tau, cfg.hidden, cfg.freq)?;
+        let t = timestep_embedder(b, "t_embedder", tau, cfg.hidden, cfg.freq, cfg.timestep_init)?;
         let zc = b.linear("z_embedder", z_cond, h.clone(), LinearInit::Xavier, true)?;
         let ac = b.linear("a_embedder", alpha, h.clone(), LinearInit::Xavier, true)?;
         let cat = b.concat(&[&t, &zc, &ac], "hidden")?;

@@ -34,8 +34,8 @@ pub struct VicregTerms {
     pub cov: Tensor,
 }
 
-fn var_term(b: &mut ModelBuilder, x: &Tensor, batch: &str, cfg: &VicregConfig) -> Result<Tensor> {
-    let v = b.reduce(afro_dsl::ReduceKind::Var { ddof: cfg.ddof }, x, &[batch])?;
+fn var_term(b: &mut ModelBuilder, x: &Tensor, samples: &[&str], cfg: &VicregConfig) -> Result<Tensor> {
+    let v = b.reduce(afro_dsl::ReduceKind::Var { ddof: cfg.ddof }, x, samples)?;
     let v = b.shift(&v, cfg.eps)?;
     let std = b.unary(afro_dsl::UnaryOp::Sqrt, &v)?;
     let neg = b.scale(&std, -1.0)?;
@@ -71,7 +71,8 @@ pub fn covariance_penalty(b: &mut ModelBuilder, x: &Tensor, samples: &[&str]) ->
     b.scale(&total, 1.0 / d as f64)
 }
 
-/// VICReg of `pred` against `target`, both `[batch, z]` (`batch` is the first dimension).
+/// VICReg of `pred` against `target`, both `[samples.., z]`: every dimension but the last is a sample
+/// dimension (one batch, or windows x pairs), over which variances and covariances are taken.
 pub fn vicreg(
     b: &mut ModelBuilder,
     name: &str,
@@ -79,20 +80,21 @@ pub fn vicreg(
     target: &Tensor,
     cfg: &VicregConfig,
 ) -> Result<VicregTerms> {
-    if pred.ty.rank() != 2 || pred.ty != target.ty {
+    if pred.ty.rank() < 2 || pred.ty != target.ty {
         return Err(SpecError::op(
             &b.path(),
             "vicreg",
-            format!("needs pred and target of one type [batch, z], got {} and {}", pred.ty, target.ty),
+            format!("needs pred and target of one type [samples.., z], got {} and {}", pred.ty, target.ty),
         ));
     }
-    let batch = pred.ty.dims[0].name.clone();
+    let owned: Vec<String> = pred.ty.dims[..pred.ty.rank() - 1].iter().map(|d| d.name.clone()).collect();
+    let samples: Vec<&str> = owned.iter().map(String::as_str).collect();
     b.scoped(name, |b| {
         let inv = b.mse(pred, target)?;
-        let (vp, vt) = (var_term(b, pred, &batch, cfg)?, var_term(b, target, &batch, cfg)?);
+        let (vp, vt) = (var_term(b, pred, &samples, cfg)?, var_term(b, target, &samples, cfg)?);
         let vs = b.add(&vp, &vt)?;
         let var = b.scale(&vs, 0.5)?;
-        let (cp, ct) = (covariance_penalty(b, pred, &[&batch])?, covariance_penalty(b, target, &[&batch])?);
+        let (cp, ct) = (covariance_penalty(b, pred, &samples)?, covariance_penalty(b, target, &samples)?);
         let cov = b.add(&cp, &ct)?;
         let wi = b.scale(&inv, cfg.inv_weight)?;
         let wv = b.scale(&var, cfg.var_weight)?;

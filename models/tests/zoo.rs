@@ -221,6 +221,94 @@ fn afro_objective_trains_the_online_networks_only() {
     })
 }
 
+/// Population std of a parameter's entries.
+fn param_std(params: &Bound<'_, PyDict>, name: &str) -> f64 {
+    let v: Vec<f64> = params
+        .get_item(name)
+        .unwrap()
+        .unwrap_or_else(|| panic!("no {name}"))
+        .call_method0("ravel")
+        .unwrap()
+        .call_method0("tolist")
+        .unwrap()
+        .extract()
+        .unwrap();
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+#[test]
+fn fdm_init_switches_set_the_timestep_embedder_and_output_layer() {
+    // Timestep embedder Linear(freq 32, hidden 32): normal(0.02) has std 0.02, xavier-uniform
+    // sqrt(2 / (fan_in + fan_out)) = sqrt(2 / 64) = 0.177; the output Linear(32, 64) is all zeros under
+    // zero_init_output and xavier (std sqrt(2 / 96) = 0.144) without it. 1024 and 2048 entries: the sample std
+    // lies within a few percent.
+    use afro_models::dit::TimestepInit;
+    let reference = AfroConfig {
+        fdm: FdmConfig { zero_init_output: false, timestep_init: TimestepInit::Xavier, ..small_afro().fdm },
+        ..small_afro()
+    };
+    with_py(|py| {
+        for (cfg, t_std, out_std) in
+            [(small_afro(), 0.02, 0.0), (reference, (2.0f64 / 64.0).sqrt(), (2.0f64 / 96.0).sqrt())]
+        {
+            let g = afro_objective(&cfg).unwrap();
+            let params = Model::lower(py, g, None, LowerOptions::default()).unwrap().init(py, 0)?;
+            for w in ["fdm.t_embedder.mlp.0.weight", "fdm.t_embedder.mlp.2.weight"] {
+                let got = param_std(&params, w);
+                assert!((got / t_std - 1.0).abs() < 0.1, "{w}: std {got}, expected {t_std}");
+            }
+            let got = param_std(&params, "fdm.final.weight");
+            assert!((got - out_std).abs() <= 0.1 * out_std, "fdm.final.weight: std {got}, expected {out_std}");
+        }
+        Ok(())
+    })
+}
+
+#[test]
+fn afro_objective_reports_each_collapse_monitor() {
+    // The spreads are means over dims of the batch std; with a zero-initialised FDM output the first
+    // prediction is the output bias (zero), so its spread is 0 and its variance term is at its ceiling
+    // relu(1 - sqrt(0 + 1e-4)) = 0.99, averaged with the target's.
+    let g = afro_objective(&small_afro()).unwrap();
+    for k in [
+        "feature_std",
+        "teacher_std",
+        "fwd_pred_std",
+        "fwd_target_std",
+        "fwd_inv",
+        "fwd_var",
+        "fwd_cov",
+        "bwd_pred_std",
+        "bwd_target_std",
+        "bwd_inv",
+        "bwd_var",
+        "bwd_cov",
+    ] {
+        assert!(g.output(k).is_some(), "no output {k}");
+    }
+    with_py(|py| {
+        let model = Model::lower(py, g, None, LowerOptions::default()).unwrap();
+        let params = model.init(py, 0)?;
+        let batch = example_inputs(py, &model, &BTreeMap::from([("B".to_string(), 8)]), 3)?;
+        let rng = py.import("jax.random")?.call_method1("key", (0,))?;
+        let out = model.apply(py, params.as_any(), batch.as_any(), Some(&rng), false)?;
+        let get = |k: &str| -> f64 { out.get_item(k).unwrap().unwrap().extract().unwrap() };
+        assert!(get("fwd_pred_std") < 1e-6, "zero-init output: {}", get("fwd_pred_std"));
+        let target_std = get("fwd_target_std");
+        assert!(target_std > 0.0);
+        // var = mean of the two branches' hinges. The target's, mean_j (1 - sqrt(var_j + 1e-4)) for stds below 1,
+        // lies in [1 - target_std - 0.01, 1 - target_std] (sqrt(a + b) <= sqrt(a) + sqrt(b)).
+        let var = get("fwd_var");
+        let (lo, hi) = (0.5 * (0.99 + 1.0 - target_std - 0.01), 0.5 * (0.99 + 1.0 - target_std));
+        assert!(target_std < 1.0 && var >= lo - 1e-5 && var <= hi + 1e-5, "var {var} not in [{lo}, {hi}]");
+        let loss_fwd = get("loss_fwd");
+        let recomposed = 25.0 * get("fwd_inv") + 25.0 * var + get("fwd_cov");
+        assert!((loss_fwd - recomposed).abs() < 1e-4 * loss_fwd.abs().max(1.0), "{loss_fwd} vs {recomposed}");
+        Ok(())
+    })
+}
+
 mod policy {
     use super::*;
     use afro_models::diffusion::{sample, SamplerConfig};
@@ -332,6 +420,43 @@ mod policy {
             }
             Ok(())
         });
+    }
+
+    #[test]
+    fn diffusers_0_11_ddim_matches_its_update_written_out_on_three_steps() {
+        // diffusers 0.11.1's DDIMScheduler.step for 'sample' prediction, eta = 0, written out from its code:
+        //   x0 = clip(out); x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) out   (out, not the implied noise)
+        // on 3 of 30 training steps (timesteps 20, 10, 0) around the denoiser out = 0.5 x_t, whose first x0 leaves
+        // [-1, 1] for the first row, so the clipped and raw outputs differ.
+        let abar = squared_cosine_alphas_cumprod(30);
+        let cfg = SamplerConfig {
+            train_steps: 30,
+            inference_steps: 3,
+            ddim_update: afro_models::diffusion::DdimUpdate::Diffusers011,
+            ..SamplerConfig::default()
+        };
+        assert_eq!(cfg.timesteps(), vec![20, 10, 0]);
+        let mut b = ModelBuilder::new("ddim_011");
+        let x = b.input_f32("x", vec![Dim::sym("batch", "B"), Dim::new("z", 1)]).unwrap();
+        let mut half = |b: &mut ModelBuilder, x: &afro_dsl::Tensor, _: &afro_dsl::Tensor, _: bool| b.scale(x, 0.5);
+        let y = sample(&mut b, &x, &abar, &cfg, &mut half).unwrap();
+        b.output("y", &y).unwrap();
+        let graph = b.finish().unwrap();
+        for start in [2.5f64, -0.4] {
+            let mut v = start;
+            let mut textbook = start;
+            for (t, prev) in [(20usize, abar[10]), (10, abar[0]), (0, 1.0)] {
+                let out = 0.5 * v;
+                v = prev.sqrt() * out.clamp(-1.0, 1.0) + (1.0 - prev).sqrt() * out;
+                let x0 = (0.5 * textbook).clamp(-1.0, 1.0);
+                let eps = (textbook - abar[t].sqrt() * x0) / (1.0 - abar[t]).sqrt();
+                textbook = prev.sqrt() * x0 + (1.0 - prev).sqrt() * eps;
+            }
+            let got = run_sampler(graph.clone(), &[start as f32], 1, 0)[0][0];
+            assert!((got - v).abs() < 1e-5, "start {start}: {got} vs diffusers 0.11.1 {v}");
+            // The two updates really differ on this example.
+            assert!((v - textbook).abs() > 1e-2, "start {start}: {v} vs textbook {textbook}");
+        }
     }
 
     #[test]
@@ -486,6 +611,77 @@ fn policy_objective_freezes_or_trains_the_encoder() {
         let loss: f64 = m.get_item("loss")?.unwrap().extract()?;
         assert!(loss.is_finite() && loss > 0.0);
         assert_eq!(enc(&p)?, before, "a frozen encoder is untouched");
+        Ok(())
+    })
+}
+
+#[test]
+fn window_objective_equals_the_pair_by_pair_loss_and_gradients() {
+    // 3 windows of 4 frames (frames 0, k, 2k, 3k of each): 3 pairs each, 9 pairs in all. The pair graph gets the
+    // same pairs listed window by window; the diffusion noise and steps are drawn per pair with the same rng,
+    // so loss, every metric and every gradient agree to f32 rounding.
+    use afro_models::afro::afro_window_objective;
+    // A xavier FDM output, so that every network gets a gradient (a zero one passes none upstream at first).
+    let cfg = AfroConfig { fdm: FdmConfig { zero_init_output: false, ..small_afro().fdm }, ..small_afro() };
+    let (windows, pairs) = (3usize, 3usize);
+    let window = afro_window_objective(&cfg, pairs).unwrap();
+    let pair = afro_objective(&cfg).unwrap();
+    assert_eq!(
+        window.params.iter().map(|p| &p.name).collect::<Vec<_>>(),
+        pair.params.iter().map(|p| &p.name).collect::<Vec<_>>()
+    );
+    with_py(|py| {
+        let np = py.import("numpy")?;
+        let globals = PyDict::new(py);
+        globals.set_item("np", &np)?;
+        let code = format!(
+            "f = np.random.default_rng(5).normal(size=({windows}, {f}, 32, 3)).astype('float32')\n\
+             window_in = {{'frames': f}}\n\
+             pair_in = {{'obs_t': f[:, :-1].reshape(-1, 32, 3), 'obs_tk': f[:, 1:].reshape(-1, 32, 3)}}",
+            f = pairs + 1
+        );
+        py.run(&std::ffi::CString::new(code).unwrap(), Some(&globals), None)?;
+        let params = Model::lower(py, pair.clone(), None, LowerOptions::default()).unwrap().init(py, 0)?;
+        // Off the zero-initialised adaLN layers (which pass no gradient upstream at init): every weight moved a
+        // little, so the encoder, IDM and FDM all get gradients to compare.
+        globals.set_item("params", &params)?;
+        py.run(
+            c"import jax\nparams = {k: v + 0.05 * jax.random.normal(jax.random.key(i), v.shape) \
+              for i, (k, v) in enumerate(sorted(params.items()))}",
+            Some(&globals),
+            None,
+        )?;
+        let params = globals.get_item("params")?.unwrap();
+        let jax = py.import("jax")?;
+        let key = py.import("jax.random")?.call_method1("key", (4,))?;
+        let run = |g: &Graph, inputs: &str| -> PyResult<(Bound<'_, PyDict>, Bound<'_, PyDict>)> {
+            let lf = afro_lowering::loss_fn(py, g.clone(), "loss", LowerOptions::default()).unwrap();
+            let vg = jax.call_method1("value_and_grad", (lf, 0, true))?;
+            let ((_loss, aux), grads): ((Bound<PyAny>, Bound<PyDict>), Bound<PyDict>) =
+                vg.call1((&params, globals.get_item(inputs)?.unwrap(), &key))?.extract()?;
+            Ok((aux, grads))
+        };
+        let (aux_w, grad_w) = run(&window, "window_in")?;
+        let (aux_p, grad_p) = run(&pair, "pair_in")?;
+        for (k, v) in aux_p.iter() {
+            let (a, b): (f64, f64) = (v.extract()?, aux_w.get_item(&k)?.unwrap().extract()?);
+            assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{k}: pairs {a}, windows {b}");
+        }
+        assert!(aux_p.len() > 10, "the metrics are compared too");
+        let (mut trained, mut encoder_grads, mut bad) = (0, 0, vec![]);
+        for (k, g) in grad_p.iter() {
+            let gw = grad_w.get_item(&k)?.unwrap();
+            let scale: f64 = np.call_method1("abs", (&g,))?.call_method0("max")?.extract()?;
+            let diff: f64 =
+                np.call_method1("abs", (g.call_method1("__sub__", (&gw,))?,))?.call_method0("max")?.extract()?;
+            if diff > 1e-4 * scale.max(1e-3) {
+                bad.push(format!("{k}: {diff} (scale {scale})"));
+            }
+            trained += (scale > 0.0) as usize;
+            encoder_grads += (scale > 0.0 && k.to_string().starts_with("encoder.")) as usize;
+        }
+        assert!(bad.is_empty(), "gradients differ: {bad:#?}");
+        assert!(trained > 20 && encoder_grads > 0, "only {trained} parameters have a gradient");
         Ok(())
     })
 }

@@ -10,6 +10,7 @@ pub mod jsonl;
 pub mod markdown;
 pub mod plots;
 pub mod probe;
+pub mod probes;
 pub mod report;
 pub mod run;
 pub mod scores;

@@ -66,8 +66,20 @@ pub fn linear_probe(
     lambda: f64,
     test_every: usize,
 ) -> Result<Probe, ProbeError> {
+    linear_probe_split(x, d, y, s, lambda, |i| test_every > 0 && i % test_every == test_every - 1)
+}
+
+/// [`linear_probe`] with the test rows chosen by `is_test` (for example whole episodes, so that no test frame
+/// has a near-identical neighbour in the training split).
+pub fn linear_probe_split(
+    x: &[f32],
+    d: usize,
+    y: &[f32],
+    s: usize,
+    lambda: f64,
+    is_test: impl Fn(usize) -> bool,
+) -> Result<Probe, ProbeError> {
     let n = x.len().checked_div(d).unwrap_or(0);
-    let is_test = |i: usize| test_every > 0 && i % test_every == test_every - 1;
     let train: Vec<usize> = (0..n).filter(|&i| !is_test(i)).collect();
     let test: Vec<usize> = (0..n).filter(|&i| is_test(i)).collect();
     if train.len() < 2 || test.is_empty() {

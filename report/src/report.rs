@@ -120,6 +120,11 @@ pub fn write(runs: &[Run], out: &Path, opts: &Options) -> anyhow::Result<Report>
     if !features.is_empty() {
         markdown += &features_section(&features, opts);
     }
+    let probed: Vec<(String, &crate::probes::ProbeReport)> =
+        ordered.iter().filter_map(|r| r.probes.as_ref().map(|p| (r.label(), p))).collect();
+    if !probed.is_empty() {
+        markdown += &crate::probes::section(&probed);
+    }
     if !plot_md.is_empty() {
         markdown += &format!("## Plots\n\n{plot_md}");
     }

@@ -31,6 +31,8 @@ pub struct Run {
     pub pretrain: Option<Vec<MetricRow>>,
     pub policy: Option<Vec<MetricRow>>,
     pub features: Option<PathBuf>,
+    /// `probes.json`: the run's encoder against random inits (absent in runs made before it existed).
+    pub probes: Option<crate::probes::ProbeReport>,
 }
 
 impl Run {
@@ -39,6 +41,12 @@ impl Run {
         let eval_path = dir.join("policy").join("eval.jsonl");
         let evals = if eval_path.is_file() { read_evals(&eval_path)? } else { Vec::new() };
         let features = Some(dir.join("features.safetensors")).filter(|p| p.is_file());
+        let probe_path = dir.join("probes.json");
+        let probes = if probe_path.is_file() {
+            Some(crate::probes::ProbeReport::load(&probe_path).map_err(|msg| ReportError::bad_file(&probe_path, msg))?)
+        } else {
+            None
+        };
         Ok(Run {
             dir: dir.to_path_buf(),
             summary,
@@ -46,6 +54,7 @@ impl Run {
             pretrain: read_metrics_if_present(&dir.join("pretrain").join("metrics.jsonl"))?,
             policy: read_metrics_if_present(&dir.join("policy").join("metrics.jsonl"))?,
             features,
+            probes,
         })
     }
 

@@ -1,11 +1,12 @@
-//! `afro bench models`: throughput of the AFRO pretraining step and the DP3 policy train step.
-//! Defaults are the paper's sizes (192 windows x 16 pairs, 512 points; policy batch 128).
+//! `afro bench models`: throughput of the AFRO pretraining step (pair lists, the baseline, and whole windows with
+//! each frame encoded once, as the pipeline runs it; the ratio of the two is printed) and the DP3 policy train
+//! step. Defaults are the paper's sizes (192 windows x 16 pairs, 512 points; policy batch 128).
 
 use crate::cmd::{parse_compute, with_python};
 use afro_dsl::{Graph, OptimizerSpec};
 use afro_lowering::emit::example_inputs;
 use afro_lowering::{LowerOptions, Model, TrainStep};
-use afro_models::afro::{afro_objective, AfroConfig};
+use afro_models::afro::{afro_objective, afro_window_objective, AfroConfig};
 use afro_models::encoder::EncoderConfig;
 use afro_models::policy::{policy_objective, PolicyConfig};
 use pyo3::prelude::*;
@@ -24,6 +25,18 @@ pub struct Args {
     /// The point-cloud encoder of both cases.
     #[arg(long, value_enum, default_value = "pointnet")]
     pub encoder: EncoderArg,
+    /// Which train steps to time.
+    #[arg(long, value_enum, default_value = "all")]
+    pub case: CaseArg,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CaseArg {
+    All,
+    /// The two AFRO pretraining steps (pairs, shared frames).
+    Afro,
+    /// The DP3 policy train step.
+    Policy,
 }
 
 /// The batch shapes of both train-step benchmarks (`bench models`, `bench parallel`).
@@ -95,8 +108,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         EncoderArg::Pointnet => EncoderConfig::default(),
         EncoderArg::PointTransformer => EncoderConfig::point_transformer(),
     };
-    let afro =
-        afro_objective(&AfroConfig { points: a.batch.points, encoder: encoder.clone(), ..AfroConfig::default() })?;
+    let afro_cfg = AfroConfig { points: a.batch.points, encoder: encoder.clone(), ..AfroConfig::default() };
+    let afro = afro_objective(&afro_cfg)?;
+    let afro_windows = afro_window_objective(&afro_cfg, a.batch.pairs)?;
     let policy = policy_objective(&PolicyConfig { points: a.batch.points, encoder, ..PolicyConfig::default() })?;
     with_python(|py| {
         let jax = py.import("jax")?;
@@ -105,22 +119,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("afro bench models on {backend} ({kind}), compute {:?}, encoder {:?}", a.compute.compute, a.encoder);
         let pairs = a.batch.windows * a.batch.pairs;
         let mut rows = vec![];
-        let (c, s) = time_case(py, afro, pairs, a.iters, a.compute)?;
-        rows.push(Row {
-            case: "afro_pretrain_step",
-            batch: format!("{} windows x {} pairs", a.batch.windows, a.batch.pairs),
-            samples: pairs,
-            compile_s: c,
-            step_s: s,
-        });
-        let (c, s) = time_case(py, policy, a.batch.policy_batch, a.iters, a.compute)?;
-        rows.push(Row {
-            case: "policy_train_step",
-            batch: a.batch.policy_batch.to_string(),
-            samples: a.batch.policy_batch,
-            compile_s: c,
-            step_s: s,
-        });
+        let mut ratio = None;
+        if a.case != CaseArg::Policy {
+            let batch = format!("{} windows x {} pairs", a.batch.windows, a.batch.pairs);
+            let (c, pair_step) = time_case(py, afro, pairs, a.iters, a.compute)?;
+            let case = "afro_pretrain_step (pairs)";
+            rows.push(Row { case, batch: batch.clone(), samples: pairs, compile_s: c, step_s: pair_step });
+            let (c, window_step) = time_case(py, afro_windows, a.batch.windows, a.iters, a.compute)?;
+            let case = "afro_pretrain_step (shared frames)";
+            rows.push(Row { case, batch, samples: pairs, compile_s: c, step_s: window_step });
+            ratio = Some(pair_step / window_step);
+        }
+        if a.case != CaseArg::Afro {
+            let (c, s) = time_case(py, policy, a.batch.policy_batch, a.iters, a.compute)?;
+            rows.push(Row {
+                case: "policy_train_step",
+                batch: a.batch.policy_batch.to_string(),
+                samples: a.batch.policy_batch,
+                compile_s: c,
+                step_s: s,
+            });
+        }
         println!("\n| case | batch | points | first step (compile) s | step ms | steps/s | samples/s |");
         println!("|---|---|---|---|---|---|---|");
         for r in rows {
@@ -135,7 +154,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 r.samples as f64 / r.step_s
             );
         }
-        println!("\nsamples: frame pairs for AFRO (each encodes 2 frames with the online and the teacher encoder), episodes' windows for the policy");
+        if let Some(ratio) = ratio {
+            println!(
+                "\nshared frames vs pairs: {ratio:.2}x the pairs/s ({} frames encoded per window instead of {})",
+                a.batch.pairs + 1,
+                2 * a.batch.pairs
+            );
+        }
+        println!(
+            "samples: frame pairs for AFRO (pairs: each encodes its 2 frames with the online and the teacher \
+             encoder; shared frames: each frame of a window once), episodes' windows for the policy"
+        );
         Ok(())
     })
 }

@@ -1,5 +1,6 @@
 //! The pipeline commands over one run config: `afro run` (the whole sweep, then the report), and its stages
-//! one at a time: `afro pretrain`, `afro train-policy`, `afro eval`.
+//! one at a time: `afro pretrain`, `afro train-policy`, `afro eval`; `afro probe` scores encoders against
+//! random inits of the same architecture.
 
 use crate::cmd::with_python;
 use afro_training::config::RunConfig;
@@ -183,6 +184,63 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             r.success.len(),
             t0.elapsed().as_secs_f64()
         );
+        Ok(())
+    })
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ProbeArgs {
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Encoders to probe, as LABEL=CHECKPOINT (pretraining or policy checkpoints). Default: the config's AFRO
+    /// pretraining checkpoint of the task and seed, and the `dp3` policy's if it exists.
+    #[arg(long = "checkpoint", value_name = "LABEL=PATH")]
+    pub checkpoints: Vec<String>,
+    /// Random inits of the same encoder to compare with (seeds 1000, 1001, ...).
+    #[arg(long, default_value_t = 5)]
+    pub random_inits: u64,
+    /// Frame interval of the state-change probe (default: the config's `pretrain.model.interval`).
+    #[arg(long)]
+    pub interval: Option<usize>,
+    /// Write the scores as JSON here (the table is printed either way).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn probe(a: ProbeArgs) -> anyhow::Result<()> {
+    use afro_training::config::Pretraining;
+    let s = a.stage.select()?;
+    let mut checkpoints: Vec<(String, PathBuf)> = Vec::new();
+    for c in &a.checkpoints {
+        let (label, path) = c.split_once('=').with_context(|| format!("--checkpoint `{c}`: expected LABEL=PATH"))?;
+        checkpoints.push((label.to_string(), PathBuf::from(path)));
+    }
+    if checkpoints.is_empty() {
+        let pretrained = s.cfg.pretrain_dir(&s.task, Pretraining::Afro, s.seed).join("last.safetensors");
+        checkpoints.push(("afro pretrained".into(), pretrained));
+        let dp3 = s.cfg.run_dir(&s.task, "dp3", s.seed).join("policy/last.safetensors");
+        if dp3.exists() {
+            checkpoints.push(("dp3 trained".into(), dp3));
+        }
+    }
+    for (label, path) in &checkpoints {
+        anyhow::ensure!(path.exists(), "{label}: no checkpoint at {}", path.display());
+    }
+    let data = demos_of(&s.cfg, &s.task)?;
+    let spec = afro_training::probes::ProbeSpec {
+        interval: a.interval.unwrap_or(s.cfg.pretrain.model.interval),
+        chunk: s.cfg.policy.action_steps,
+        ..Default::default()
+    };
+    let seeds: Vec<u64> = (0..a.random_inits).map(|i| 1000 + i).collect();
+    with_backend(|py| {
+        let refs: Vec<(String, &std::path::Path)> = checkpoints.iter().map(|(l, p)| (l.clone(), p.as_path())).collect();
+        let report = afro_training::probes::probe(py, s.cfg.encoder(), &data.demos, &refs, None, &seeds, &spec)?;
+        println!("{}", report.markdown());
+        if let Some(out) = &a.out {
+            report.save(out)?;
+            println!("scores: {}", out.display());
+        }
         Ok(())
     })
 }

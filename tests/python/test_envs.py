@@ -158,3 +158,22 @@ def test_expert_rollout_shapes():
     # Episode i of a seed does not depend on the batch it ran in.
     again = ExpertCollector("push", batch=1, points=0, steps=2).collect(seed=0, first=1)
     np.testing.assert_allclose(again["obs"][0, 0], out["obs"][1, 0], atol=1e-5)
+
+
+def test_warp_module_loads_do_not_reach_the_terminal(capfd):
+    """Importing afro_envs turns Warp's per-module load lines and banner off (Warp 1.18 prints them at its INFO
+    log level): a kernel compiled and launched afterwards prints neither."""
+    import afro_envs  # noqa: F401
+    import warp as wp
+
+    @wp.kernel
+    def _double_for_quiet_check(x: wp.array(dtype=float)):
+        i = wp.tid()
+        x[i] = 2.0 * x[i]
+
+    a = wp.array([1.0, 2.0], dtype=float, device="cpu")
+    wp.launch(_double_for_quiet_check, dim=2, inputs=[a], device="cpu")
+    assert a.numpy().tolist() == [2.0, 4.0]
+    out, err = capfd.readouterr()
+    # (Warp's warning that no CUDA driver is there stays: it says why the GPU is not used.)
+    assert "load on device" not in out + err and "initialized" not in out + err, out + err

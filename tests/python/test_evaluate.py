@@ -202,3 +202,38 @@ def test_constant_action_round_trips_the_norm_without_recompiling(ev):
     np.testing.assert_allclose(CAPTURED[0][0][0], first_clouds[0][1], atol=1e-5)
     np.testing.assert_allclose(shifted["agent_pos"][0], out["agent_pos"][1], atol=1e-5)
     assert np.abs(first_clouds[0][0] - first_clouds[0][1]).max() > 1e-2  # the two episodes' scenes differ
+
+
+def test_chunk_tail_counts_a_transient_success_only_on_the_last_obs_steps_of_a_chunk():
+    """The reference's multi-step wrapper reports the last obs_steps (2) of each 8-step chunk: a success that
+    holds on steps 2-4 of a chunk is missed, one on step 6 or 7 (0-based) counts; the final-step rule (Adroit)
+    keeps every flag; "any" keeps every flag."""
+    from afro_envs import suite
+    from afro_envs.evaluate import counted_success
+
+    T = 20  # chunks [0, 8), [8, 16) and a cut one [16, 20)
+    def flags_at(*steps):
+        f = np.zeros((T, 1), bool)
+        f[list(steps), 0] = True
+        return jnp.asarray(f)
+
+    def episode(steps, rule=suite.ANY, which="chunk_tail"):
+        counted = counted_success(flags_at(*steps), rule, which, ACT, OBS)
+        return bool(suite.episode_success(counted, rule)[0])
+
+    assert not episode([2, 3, 4])            # inside the first chunk, off its tail
+    assert episode([6])                      # step 6 = 8 - 2: the first counted step of chunk 0
+    assert episode([15])                     # the last step of chunk 1
+    assert not episode([8, 9, 10, 11, 12, 13])
+    assert not episode([17])                 # the cut last chunk's tail (steps 22, 23) never runs
+    assert episode([2, 3, 4], which="any")
+    # Counted steps written out: 6, 7, 14, 15 (and 22, 23 beyond T).
+    counted = np.asarray(counted_success(jnp.ones((T, 1), bool), suite.ANY, "chunk_tail", ACT, OBS))[:, 0]
+    assert np.flatnonzero(counted).tolist() == [6, 7, 14, 15]
+    # The final-step rule is left alone: its one counted step is the episode's last.
+    assert episode([T - 1], rule=suite.FINAL)
+
+
+def test_unknown_success_steps_is_refused_with_the_known_ones():
+    with pytest.raises(ValueError, match="chunk_tail"):
+        PolicyEvaluator(TASK, 1, points=0, success_steps="last")

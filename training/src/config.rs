@@ -143,6 +143,12 @@ pub struct PretrainConfig {
     pub window: usize,
     pub pad_before: usize,
     pub pad_after: usize,
+    /// The last this many episodes are left out of pretraining (the reference holds out 1 of 25 as a validation
+    /// split it never uses; 0 trains on all).
+    pub holdout_episodes: usize,
+    /// Encode each frame of a window once and build its pairs from those features (the reference code's way,
+    /// half the encoder passes); `false` encodes both frames of every pair. The loss is the same either way.
+    pub share_frames: bool,
     /// Normalise point clouds with the dataset's limits too (the reference does).
     pub normalize_points: bool,
     pub optim: OptimConfig,
@@ -162,6 +168,8 @@ impl Default for PretrainConfig {
             window: 33,
             pad_before: 1,
             pad_after: 7,
+            holdout_episodes: 0,
+            share_frames: true,
             normalize_points: true,
             optim: OptimConfig::default(),
             log_every: 10,
@@ -187,8 +195,14 @@ pub struct PolicyStageConfig {
     pub eval_episodes: usize,
     /// Environments per evaluation batch.
     pub eval_batch: usize,
-    /// Seed of the evaluation episodes (fixed across evaluations; distinct from the demos' seed).
+    /// Seed of the evaluation episodes (distinct from the demos' seed).
     pub eval_seed: u64,
+    /// Fresh initial states and sampling noise at every evaluation (the reference): the evaluation after epoch
+    /// e uses seed `eval_seed + e`. `false` runs the same episodes every time, so curves differ only by training.
+    pub eval_fresh: bool,
+    /// Which steps' success counts: `any` step or the `chunk_tail` (the last obs_steps of each executed chunk,
+    /// as the reference's runner counts).
+    pub success_steps: afro_envs::evaluate::SuccessSteps,
     /// Cut evaluation episodes at this many env steps (default: the task's cap, 200 for MetaWorld).
     pub eval_max_steps: Option<usize>,
     /// The policy network; its `encoder` and `encoder_mode` come from the method and the pretraining config.
@@ -208,6 +222,8 @@ impl Default for PolicyStageConfig {
             eval_episodes: 50,
             eval_batch: 50,
             eval_seed: 1_000_000,
+            eval_fresh: false,
+            success_steps: afro_envs::evaluate::SuccessSteps::Any,
             eval_max_steps: None,
             model: PolicyConfig::default(),
         }
@@ -384,8 +400,16 @@ pub fn parse_with_overrides<T: serde::de::DeserializeOwned>(text: &str, override
     for o in overrides {
         apply_override(&mut doc, o)?;
     }
-    // serde's message names the unknown or mistyped key; keep it as the whole error.
-    toml::Value::Table(doc).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))
+    // serde's message names an unknown key but not where a bad value sits: prefix the key path to it.
+    serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
+        let path = e.path().to_string();
+        let message = e.into_inner().message().to_string();
+        if path == "." {
+            anyhow::anyhow!("{message}")
+        } else {
+            anyhow::anyhow!("{path}: {message}")
+        }
+    })
 }
 
 fn apply_override(doc: &mut toml::Table, spec: &str) -> anyhow::Result<()> {
@@ -454,5 +478,45 @@ mod tests {
         assert_eq!(cfg.method_config("afro").unwrap().encoder, EncoderMode::Frozen);
         assert_eq!(cfg.method_config("mine").unwrap().encoder, EncoderMode::Finetune);
         assert_eq!(cfg.method_config("dp3").unwrap().pretrain, Pretraining::None);
+    }
+
+    #[test]
+    fn the_reference_config_selects_the_authors_code_values() {
+        use afro_envs::evaluate::SuccessSteps;
+        use afro_models::afro::{EmaTiming, TeacherInit};
+        use afro_models::diffusion::DdimUpdate;
+        use afro_models::dit::TimestepInit;
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/reference.toml");
+        let r = RunConfig::load(&path, &[]).unwrap();
+        let paper = RunConfig::load(&path.with_file_name("paper.toml"), &[]).unwrap();
+        let m = &r.pretrain.model;
+        assert_eq!((m.interval, r.pretrain.pad_before, r.pretrain.pad_after), (2, 0, 7));
+        assert_eq!(r.pretrain.holdout_episodes, 1);
+        assert_eq!(m.teacher_init, TeacherInit::Independent);
+        assert_eq!(m.ema.timing, EmaTiming::BeforeStep);
+        assert!(!m.fdm.zero_init_output);
+        assert_eq!(m.fdm.timestep_init, TimestepInit::Xavier);
+        assert!(r.policy.eval_fresh);
+        assert_eq!(r.policy.success_steps, SuccessSteps::ChunkTail);
+        assert_eq!(r.policy.encoder_lr, Some(1e-5));
+        assert_eq!(r.policy.model.sampler.ddim_update, DdimUpdate::Diffusers011);
+        // The rest is the paper protocol's.
+        assert_eq!((r.tasks.clone(), r.demos.episodes, r.pretrain.epochs), (paper.tasks, 25, paper.pretrain.epochs));
+        assert_eq!((r.policy.epochs, r.policy.eval_episodes), (paper.policy.epochs, paper.policy.eval_episodes));
+    }
+
+    #[test]
+    fn unknown_switch_values_are_refused_with_the_key_named() {
+        for (key, value) in [
+            ("pretrain.model.ema.timing", "\"during\""),
+            ("pretrain.model.fdm.timestep_init", "\"kaiming\""),
+            ("pretrain.model.teacher_init", "\"twin\""),
+            ("policy.success_steps", "\"last\""),
+            ("policy.model.sampler.ddim_update", "\"diffusers_0_30\""),
+        ] {
+            let e = format!("{:#}", RunConfig::parse("", &[format!("{key}={value}")]).unwrap_err());
+            let leaf = key.rsplit('.').next().unwrap();
+            assert!(e.contains(leaf), "{key}: {e}");
+        }
     }
 }

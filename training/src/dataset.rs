@@ -92,6 +92,21 @@ impl Demos {
         Ok(demos)
     }
 
+    /// These demos less their last `n` episodes (the held-out ones); an error if none would be left.
+    pub fn without_last(&self, n: usize) -> Result<Demos> {
+        if n >= self.episodes.len() {
+            return Err(DataError::Config(format!(
+                "holding out {n} of {} episodes leaves none to train on",
+                self.episodes.len()
+            )));
+        }
+        let keep = self.episodes.len() - n;
+        let mut kept = self.clone();
+        kept.episodes.truncate(keep);
+        kept.episode_file.truncate(keep);
+        Ok(kept)
+    }
+
     /// Total steps of all episodes.
     pub fn frames(&self) -> usize {
         self.episodes.iter().map(Episode::len).sum()

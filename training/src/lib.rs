@@ -17,6 +17,7 @@ pub mod normalize;
 pub mod policy;
 pub mod prefetch;
 pub mod pretrain;
+pub mod probes;
 pub mod run;
 pub mod stage;
 pub mod windows;

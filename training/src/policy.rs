@@ -181,9 +181,11 @@ pub fn run(
     let init = Model::lower(py, graph, Some(&["loss"]), opts)?;
     let settings = ActSettings {
         task,
-        batch: p.eval_batch,
+        // No batch wider than the episodes it runs (as `afro eval` does).
+        batch: p.eval_batch.min(p.eval_episodes),
         action_steps: p.action_steps,
         max_steps: p.eval_max_steps,
+        success_steps: p.success_steps,
         opts,
         parallel: &parallel,
     };
@@ -265,10 +267,11 @@ pub fn run(
             continue;
         }
         bar.set_message(format!("evaluating {} episodes", p.eval_episodes));
+        let eval_seed = if p.eval_fresh { p.eval_seed + done } else { p.eval_seed };
         let t0 = Instant::now();
         let result = acting
             .evaluator
-            .evaluate(py, acting.act.apply_fn.bind(py).as_any(), &params, norms.as_any(), p.eval_seed, p.eval_episodes)
+            .evaluate(py, acting.act.apply_fn.bind(py).as_any(), &params, norms.as_any(), eval_seed, p.eval_episodes)
             .map_err(describe)
             .context("policy evaluation")?;
         let successes = result.success.iter().filter(|s| **s).count();
@@ -335,6 +338,7 @@ struct ActSettings<'a> {
     batch: usize,
     action_steps: usize,
     max_steps: Option<usize>,
+    success_steps: afro_envs::evaluate::SuccessSteps,
     opts: afro_lowering::LowerOptions,
     /// Episodes of a batch are split over its rollout mesh.
     parallel: &'a afro_lowering::Parallel,
@@ -345,11 +349,12 @@ impl Acting {
         // The acting graph never freezes anything, so the encoder mode is not part of its identity.
         let shape = PolicyConfig { encoder_mode: EncoderMode::Frozen, ..model.clone() };
         let key = format!(
-            "{}|{}|{}|{:?}|{:?}|{}|{}",
+            "{}|{}|{}|{:?}|{:?}|{:?}|{}|{}",
             s.task,
             s.batch,
             s.action_steps,
             s.max_steps,
+            s.success_steps,
             s.opts.compute,
             s.parallel.devices(),
             toml::to_string(&shape)?
@@ -372,6 +377,7 @@ impl Acting {
                 max_steps: s.max_steps,
                 agent_pos_dim: Some(model.state_dim),
                 action_dim: Some(model.action_dim),
+                success_steps: s.success_steps,
             },
             mesh.as_ref(),
         )
@@ -465,6 +471,7 @@ pub fn evaluate_checkpoint(
         batch,
         action_steps: stage.action_steps,
         max_steps: stage.eval_max_steps,
+        success_steps: stage.success_steps,
         opts,
         parallel: &parallel,
     };

@@ -13,7 +13,9 @@ use crate::prefetch::Prefetcher;
 use crate::stage::{self, Start};
 use crate::windows::PairSampler;
 use afro_lowering::{LowerOptions, Model, TrainStep};
-use afro_models::afro::{afro_objective, AfroConfig, TeacherInit, ENCODER, TARGET_ENCODER};
+use afro_models::afro::{
+    afro_objective, afro_window_objective, AfroConfig, EmaTiming, TeacherInit, ENCODER, TARGET_ENCODER,
+};
 use anyhow::Context;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -84,20 +86,27 @@ pub fn run(
         return Ok(Outcome { checkpoint: dir.join("last.safetensors"), seconds, steps: meta.step, final_loss });
     }
 
+    let held_out = demos.without_last(p.holdout_episodes)?;
+    let demos = &held_out;
     let norm = Normalizer::fit(demos, p.normalize_points)?;
-    let sampler = Arc::new(PairSampler::new(demos, &norm, p.window, p.model.interval, p.pad_before, p.pad_after)?);
+    let sampler = PairSampler::new(demos, &norm, p.window, p.model.interval, p.pad_before, p.pad_after)?;
+    let sampler = Arc::new(sampler.sharing_frames(p.share_frames));
     let steps_per_epoch = crate::prefetch::batches_per_epoch(sampler.len(), p.batch)? as u64;
     let total = steps_per_epoch * p.epochs;
     let pairs = sampler.pairs_per_window() * p.batch;
     let points = demos.shape.points;
 
     let model_cfg = objective_config(cfg, points);
-    let graph = afro_objective(&model_cfg)?;
+    let graph = if p.share_frames {
+        afro_window_objective(&model_cfg, sampler.pairs_per_window())?
+    } else {
+        afro_objective(&model_cfg)?
+    };
     let opts = compute_options(cfg);
     let optimizer = stage::optimizer(&p.optim, total, vec![]);
     let parallel = stage::parallel(py, cfg)?;
     let what = format!("pretrain.batch ({} windows x {} frame pairs)", p.batch, sampler.pairs_per_window());
-    stage::check_split(&parallel, &what, pairs)?;
+    stage::check_split(&parallel, &what, if p.share_frames { p.batch } else { pairs })?;
     let mut train = TrainStep::new(py, graph.clone(), "loss", &optimizer, opts)?;
     train.distribute(py, &parallel)?;
     let model = Model::lower(py, graph, Some(&["loss"]), opts)?;
@@ -148,14 +157,23 @@ pub fn run(
         let mut batches = Prefetcher::new(sampler.clone(), p.batch, seed, epoch)?;
         while let Some(batch) = batches.next_batch()? {
             let inputs = PyDict::new(py);
-            let shape = [pairs, points, 3];
-            inputs.set_item("obs_t", stage::batch_array(py, &parallel, batch.obs_t(), &shape)?)?;
-            inputs.set_item("obs_tk", stage::batch_array(py, &parallel, batch.obs_tk(), &shape)?)?;
+            if p.share_frames {
+                let shape = batch.frames_shape();
+                inputs.set_item("frames", stage::batch_array(py, &parallel, batch.frames(), &shape)?)?;
+            } else {
+                let shape = [pairs, points, 3];
+                inputs.set_item("obs_t", stage::batch_array(py, &parallel, batch.obs_t(), &shape)?)?;
+                inputs.set_item("obs_tk", stage::batch_array(py, &parallel, batch.obs_tk(), &shape)?)?;
+            }
             batches.recycle(batch);
             let rng = rngs.at(step)?;
+            let before = model_cfg.ema.timing == EmaTiming::BeforeStep;
+            if before {
+                params = ema.bind(py).call1((params, &m)).map_err(describe)?;
+            }
             let (new_params, new_state, metrics) =
                 train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
-            params = ema.bind(py).call1((new_params, &m)).map_err(describe)?;
+            params = if before { new_params } else { ema.bind(py).call1((new_params, &m)).map_err(describe)? };
             opt_state = new_state;
             step += 1;
             window_steps += 1;

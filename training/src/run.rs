@@ -89,6 +89,11 @@ pub fn ensure_pretrain(
 }
 
 /// One (task, method, seed): pretraining if the method has one, the policy with its evaluations, summary.json.
+/// The run directory's probe scores (`afro_report::probes::ProbeReport`).
+pub const PROBES: &str = "probes.json";
+/// Random inits the run's encoder is compared with.
+const PROBE_RANDOM_SEEDS: [u64; 3] = [1000, 1001, 1002];
+
 pub fn run_one(
     py: Python<'_>,
     cfg: &RunConfig,
@@ -147,6 +152,27 @@ pub fn run_one(
     if afro_report::features::Features::load(&features).is_err() {
         crate::features::write(py, cfg.encoder(), demos, &encoder_checkpoint, 1000, &features)
             .with_context(|| format!("encoder features for {}", features.display()))?;
+    }
+    // The encoder against random inits of its architecture (the report's "did pretraining help" table).
+    let probes = run_dir.join(PROBES);
+    if afro_report::probes::ProbeReport::load(&probes).is_err() && demos.episodes.len() >= 2 {
+        let spec = crate::probes::ProbeSpec {
+            interval: cfg.pretrain.model.interval,
+            chunk: cfg.policy.action_steps,
+            ..Default::default()
+        };
+        let label = format!("{method} ({})", if m.pretrain == Pretraining::None { "trained" } else { "encoder" });
+        let report = crate::probes::probe(
+            py,
+            cfg.encoder(),
+            demos,
+            &[(label, encoder_checkpoint.as_path())],
+            None,
+            &PROBE_RANDOM_SEEDS,
+            &spec,
+        )
+        .with_context(|| format!("encoder probes for {}", probes.display()))?;
+        report.save(&probes).with_context(|| format!("writing {}", probes.display()))?;
     }
     write_summary(&run_dir, &summary)?;
     Ok(run_dir)

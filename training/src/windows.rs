@@ -122,7 +122,8 @@ fn check_fill(idx: &[usize], batch_size: usize, windows: usize) {
     }
 }
 
-/// AFRO pretraining pairs: each window gives frame pairs `(0, k), (k, 2k), ...`.
+/// AFRO pretraining pairs: each window gives frame pairs `(0, k), (k, 2k), ...`, as separate pair lists or
+/// (shared frames) as each window's frames `0, k, 2k, ...` once.
 #[derive(Debug, Clone)]
 pub struct PairSampler {
     spec: SequenceSpec,
@@ -130,13 +131,16 @@ pub struct PairSampler {
     points: usize,
     frames: Vec<Frames>,
     windows: Vec<Window>,
+    shared: bool,
 }
 
-/// `obs_t` and `obs_tk`: `[windows * pairs_per_window, points, 3]` each, a window's pairs contiguous.
+/// Pairs: `obs_t` and `obs_tk`, `[windows * pairs_per_window, points, 3]` each, a window's pairs contiguous.
+/// Shared frames: `frames`, `[windows, pairs_per_window + 1, points, 3]` (the others empty).
 #[derive(Debug, Clone)]
 pub struct PairBatch {
     obs_t: HostBuf,
     obs_tk: HostBuf,
+    frames: HostBuf,
     windows: usize,
     pairs_per_window: usize,
     points: usize,
@@ -151,9 +155,18 @@ impl PairBatch {
         &self.obs_tk
     }
 
+    pub fn frames(&self) -> &[f32] {
+        &self.frames
+    }
+
     /// `[pairs_total, points, 3]`, the shape of each of `obs_t` and `obs_tk`.
     pub fn shape(&self) -> [usize; 3] {
         [self.windows * self.pairs_per_window, self.points, 3]
+    }
+
+    /// `[windows, pairs_per_window + 1, points, 3]`, the shape of `frames`.
+    pub fn frames_shape(&self) -> [usize; 4] {
+        [self.windows, self.pairs_per_window + 1, self.points, 3]
     }
 
     /// Windows per batch.
@@ -182,7 +195,13 @@ impl PairSampler {
         let what = format!("an AFRO window of {window_len} frames (padding {pad_before} before, {pad_after} after)");
         demos.require_len(spec.min_episode_len(), &what)?;
         let frames = normalised(demos, norm, false)?;
-        Ok(PairSampler { spec, interval, points: demos.shape.points, frames, windows: windows(demos, &spec) })
+        let windows = windows(demos, &spec);
+        Ok(PairSampler { spec, interval, points: demos.shape.points, frames, windows, shared: false })
+    }
+
+    /// Batches of whole windows' frames (`PairBatch::frames`) instead of pair lists.
+    pub fn sharing_frames(self, shared: bool) -> PairSampler {
+        PairSampler { shared, ..self }
     }
 
     pub fn len(&self) -> usize {
@@ -212,9 +231,11 @@ impl PairSampler {
 
     pub fn new_batch(&self, batch_size: usize) -> PairBatch {
         let n = batch_size * self.pairs_per_window() * self.points * 3;
+        let (pair_len, frame_len) = if self.shared { (0, n + batch_size * self.points * 3) } else { (n, 0) };
         PairBatch {
-            obs_t: host_zeros(n),
-            obs_tk: host_zeros(n),
+            obs_t: host_zeros(pair_len),
+            obs_tk: host_zeros(pair_len),
+            frames: host_zeros(frame_len),
             windows: batch_size,
             pairs_per_window: self.pairs_per_window(),
             points: self.points,
@@ -230,6 +251,14 @@ impl PairSampler {
         for (b, &w) in idx.iter().enumerate() {
             let win = self.windows[w];
             let f = &self.frames[win.episode];
+            if self.shared {
+                let per = self.pairs_per_window() + 1;
+                for i in 0..per {
+                    let at = (b * per + i) * width;
+                    out.frames[at..at + width].copy_from_slice(row(&f.points, win.frame(i * k, f.len), width));
+                }
+                continue;
+            }
             for p in 0..self.pairs_per_window() {
                 let at = (b * self.pairs_per_window() + p) * width;
                 let (t, tk) = (win.frame(p * k, f.len), win.frame((p + 1) * k, f.len));

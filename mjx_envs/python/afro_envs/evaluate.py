@@ -102,15 +102,36 @@ def denormalise(y: jax.Array, pair) -> jax.Array:
     return y if pair is None else (y - pair[1]) / pair[0]
 
 
+SUCCESS_ANY = "any"
+SUCCESS_CHUNK_TAIL = "chunk_tail"
+
+
+def counted_success(flags: jax.Array, rule: str, success_steps: str, action_steps: int, obs_steps: int) -> jax.Array:
+    """The per-step flags [T, B] that count: all of them, or under "chunk_tail" with the any-step rule only the
+    last `obs_steps` steps of each `action_steps` chunk (the final-step rule keeps every flag: its one step is
+    the episode's end, not a chunk's)."""
+    if success_steps == SUCCESS_ANY or rule != suite.ANY:
+        return flags
+    step = jnp.arange(flags.shape[0])
+    tail = (step % action_steps) >= action_steps - min(obs_steps, action_steps)
+    return flags & tail[:, None]
+
+
 class PolicyEvaluator:
     """Closed-loop evaluation of a policy on `batch` environments of one task (see the module docstring)."""
 
     def __init__(self, task: str, batch: int, points: int = 512, obs_steps: int = 2, horizon: int = 16,
                  action_steps: int = 8, impl: str = "warp", max_steps: int | None = None, record: bool = False,
-                 mesh=None, agent_pos_dim: int | None = None, action_dim: int | None = None):
-        """`agent_pos_dim` / `action_dim`: the policy's sizes, checked against the task's (None: not checked)."""
+                 mesh=None, agent_pos_dim: int | None = None, action_dim: int | None = None,
+                 success_steps: str = SUCCESS_ANY):
+        """`agent_pos_dim` / `action_dim`: the policy's sizes, checked against the task's (None: not checked).
+        `success_steps`: which steps' success signal counts under the any-step rule (MetaWorld): every step
+        ("any"), or the last `obs_steps` of each executed chunk ("chunk_tail", the steps the reference's
+        multi-step wrapper reports, so a success that comes and goes inside a chunk is missed)."""
         if batch < 1 or obs_steps < 1 or action_steps < 1:
             raise ValueError("batch, obs_steps and action_steps must be positive")
+        if success_steps not in (SUCCESS_ANY, SUCCESS_CHUNK_TAIL):
+            raise ValueError(f"unknown success_steps `{success_steps}` (known: {SUCCESS_ANY}, {SUCCESS_CHUNK_TAIL})")
         if obs_steps - 1 + action_steps > horizon:
             raise ValueError(f"horizon {horizon} is shorter than obs_steps - 1 + action_steps = "
                              f"{obs_steps - 1 + action_steps}")
@@ -132,6 +153,7 @@ class PolicyEvaluator:
         if self.max_steps < 1:
             raise ValueError("max_steps must be positive")
         self.record = record
+        self.success_steps = success_steps
         self.dt = self.suite.dt
         self.renderer = (PointCloudRenderer(self.env.mj_model, self.env.mjx_model, self.local, self.camera,
                                             sharding.render_devices(mesh)) if points > 0 else None)
@@ -207,7 +229,8 @@ class PolicyEvaluator:
         _, r = jax.lax.scan(body, (state, hist), jnp.arange(self.calls))
         # [chunks, action_steps, B, ...] -> [steps, B, ...], cut at max_steps
         rec = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:])[: self.max_steps], r)
-        flags = rec["success"]  # [max_steps, B]
+        flags = counted_success(rec["success"], self.suite.rule, self.success_steps, self.action_steps,
+                                self.obs_steps)  # [max_steps, B]
         first = jnp.where(flags.any(0), jnp.argmax(flags, 0), -1).astype(jnp.int32)
         out = {"success": self.suite.episode_success(flags), "first_success": first}
         if self.record:
