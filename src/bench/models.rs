@@ -39,20 +39,53 @@ pub enum CaseArg {
     Policy,
 }
 
-/// The batch shapes of both train-step benchmarks (`bench models`, `bench parallel`).
-#[derive(clap::Args, Debug)]
+/// The batch shapes of both train-step benchmarks (`bench models`, `bench parallel`). Unset sizes are the
+/// paper's on an accelerator and [`BatchArgs::CPU`]'s on a CPU (the paper's need ~27 GB there and fail).
+#[derive(clap::Args, Debug, Clone, Copy)]
 pub struct BatchArgs {
-    /// AFRO: windows per batch (x --pairs frame pairs each).
-    #[arg(long, default_value_t = 192)]
-    pub windows: usize,
-    /// Frame pairs per window.
-    #[arg(long, default_value_t = 16)]
-    pub pairs: usize,
+    /// AFRO: windows per batch (x --pairs frame pairs each) [default: 192, on a CPU 16].
+    #[arg(long)]
+    pub windows: Option<usize>,
+    /// Frame pairs per window [default: 16, on a CPU 8].
+    #[arg(long)]
+    pub pairs: Option<usize>,
     #[arg(long, default_value_t = 512)]
     pub points: usize,
-    /// Policy: sequences per batch.
-    #[arg(long, default_value_t = 128)]
+    /// Policy: sequences per batch [default: 128, on a CPU 4].
+    #[arg(long)]
+    pub policy_batch: Option<usize>,
+}
+
+/// Batch sizes with every default filled in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Batch {
+    pub windows: usize,
+    pub pairs: usize,
+    pub points: usize,
     pub policy_batch: usize,
+}
+
+impl BatchArgs {
+    pub const PAPER: (usize, usize, usize) = (192, 16, 128);
+    pub const CPU: (usize, usize, usize) = (16, 8, 4);
+
+    /// The sizes for `backend` ("cpu" gets the small defaults); says so when a default was shrunk.
+    pub fn resolve(&self, backend: &str) -> Batch {
+        let cpu = backend == "cpu";
+        let (w, p, b) = if cpu { Self::CPU } else { Self::PAPER };
+        if cpu && (self.windows.is_none() || self.pairs.is_none() || self.policy_batch.is_none()) {
+            println!(
+                "no accelerator: unset sizes are the CPU's ({w} windows x {p} pairs, policy batch {b}; the paper's \
+                 192 x 16 and 128 need ~27 GB)"
+            );
+        }
+        Batch {
+            windows: self.windows.unwrap_or(w),
+            pairs: self.pairs.unwrap_or(p),
+            points: self.points,
+            policy_batch: self.policy_batch.unwrap_or(b),
+        }
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -100,42 +133,44 @@ fn time_case(
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        a.batch.windows * a.batch.pairs > 1 && a.batch.policy_batch > 1 && a.iters > 0,
-        "batch sizes must exceed 1 and --iters be positive"
-    );
+    anyhow::ensure!(a.iters > 0, "--iters must be positive");
     let encoder = match a.encoder {
         EncoderArg::Pointnet => EncoderConfig::default(),
         EncoderArg::PointTransformer => EncoderConfig::point_transformer(),
     };
-    let afro_cfg = AfroConfig { points: a.batch.points, encoder: encoder.clone(), ..AfroConfig::default() };
-    let afro = afro_objective(&afro_cfg)?;
-    let afro_windows = afro_window_objective(&afro_cfg, a.batch.pairs)?;
-    let policy = policy_objective(&PolicyConfig { points: a.batch.points, encoder, ..PolicyConfig::default() })?;
     with_python(|py| {
         let jax = py.import("jax")?;
         let kind = crate::cmd::device_kind(py)?;
         let backend: String = jax.call_method0("default_backend")?.extract()?;
         println!("afro bench models on {backend} ({kind}), compute {:?}, encoder {:?}", a.compute.compute, a.encoder);
-        let pairs = a.batch.windows * a.batch.pairs;
+        let batch = a.batch.resolve(&backend);
+        anyhow::ensure!(
+            batch.windows * batch.pairs > 1 && batch.pairs > 0 && batch.policy_batch > 1,
+            "batch sizes must exceed 1"
+        );
+        let afro_cfg = AfroConfig { points: batch.points, encoder: encoder.clone(), ..AfroConfig::default() };
+        let afro = afro_objective(&afro_cfg)?;
+        let afro_windows = afro_window_objective(&afro_cfg, batch.pairs)?;
+        let policy = policy_objective(&PolicyConfig { points: batch.points, encoder, ..PolicyConfig::default() })?;
+        let pairs = batch.windows * batch.pairs;
         let mut rows = vec![];
         let mut ratio = None;
         if a.case != CaseArg::Policy {
-            let batch = format!("{} windows x {} pairs", a.batch.windows, a.batch.pairs);
+            let label = format!("{} windows x {} pairs", batch.windows, batch.pairs);
             let (c, pair_step) = time_case(py, afro, pairs, a.iters, a.compute)?;
             let case = "afro_pretrain_step (pairs)";
-            rows.push(Row { case, batch: batch.clone(), samples: pairs, compile_s: c, step_s: pair_step });
-            let (c, window_step) = time_case(py, afro_windows, a.batch.windows, a.iters, a.compute)?;
+            rows.push(Row { case, batch: label.clone(), samples: pairs, compile_s: c, step_s: pair_step });
+            let (c, window_step) = time_case(py, afro_windows, batch.windows, a.iters, a.compute)?;
             let case = "afro_pretrain_step (shared frames)";
-            rows.push(Row { case, batch, samples: pairs, compile_s: c, step_s: window_step });
+            rows.push(Row { case, batch: label, samples: pairs, compile_s: c, step_s: window_step });
             ratio = Some(pair_step / window_step);
         }
         if a.case != CaseArg::Afro {
-            let (c, s) = time_case(py, policy, a.batch.policy_batch, a.iters, a.compute)?;
+            let (c, s) = time_case(py, policy, batch.policy_batch, a.iters, a.compute)?;
             rows.push(Row {
                 case: "policy_train_step",
-                batch: a.batch.policy_batch.to_string(),
-                samples: a.batch.policy_batch,
+                batch: batch.policy_batch.to_string(),
+                samples: batch.policy_batch,
                 compile_s: c,
                 step_s: s,
             });
@@ -147,7 +182,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 "| {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.0} |",
                 r.case,
                 r.batch,
-                a.batch.points,
+                batch.points,
                 r.compile_s,
                 r.step_s * 1e3,
                 1.0 / r.step_s,
@@ -157,8 +192,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if let Some(ratio) = ratio {
             println!(
                 "\nshared frames vs pairs: {ratio:.2}x the pairs/s ({} frames encoded per window instead of {})",
-                a.batch.pairs + 1,
-                2 * a.batch.pairs
+                batch.pairs + 1,
+                2 * batch.pairs
             );
         }
         println!(
@@ -167,4 +202,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unset_sizes_are_the_papers_on_an_accelerator_and_small_on_a_cpu() {
+        let unset = BatchArgs { windows: None, pairs: None, points: 512, policy_batch: None };
+        let paper = Batch { windows: 192, pairs: 16, points: 512, policy_batch: 128 };
+        assert_eq!(unset.resolve("gpu"), paper);
+        assert_eq!(unset.resolve("cpu"), Batch { windows: 16, pairs: 8, points: 512, policy_batch: 4 });
+        let given = BatchArgs { windows: Some(64), policy_batch: Some(32), ..unset };
+        assert_eq!(given.resolve("cpu"), Batch { windows: 64, pairs: 8, points: 512, policy_batch: 32 });
+        assert_eq!(given.resolve("gpu"), Batch { windows: 64, policy_batch: 32, ..paper });
+    }
 }

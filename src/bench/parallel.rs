@@ -107,20 +107,21 @@ fn time_on(py: Python<'_>, graph: &Graph, rows: usize, parallel: &Parallel, a: &
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.iters > 0 && !a.devices.is_empty(), "--iters must be positive and --devices name a count");
     anyhow::ensure!(a.devices.iter().all(|&n| n > 0), "--devices: counts must be at least 1");
-    let (graph, per, unit) = match a.case {
-        Case::Afro => {
-            let cfg = AfroConfig { points: a.batch.points, encoder: EncoderConfig::default(), ..AfroConfig::default() };
-            (afro_objective(&cfg)?, a.batch.windows * a.batch.pairs, "frame pairs")
-        }
-        Case::Policy => {
-            let cfg = PolicyConfig { points: a.batch.points, ..PolicyConfig::default() };
-            (policy_objective(&cfg)?, a.batch.policy_batch, "sequences")
-        }
-    };
     with_python(|py| {
         let jax = py.import("jax")?;
         let visible: usize = jax.call_method0("device_count")?.extract()?;
         let backend: String = jax.call_method0("default_backend")?.extract()?;
+        let batch = a.batch.resolve(&backend);
+        let (graph, per, unit) = match a.case {
+            Case::Afro => {
+                let cfg = AfroConfig { points: batch.points, encoder: EncoderConfig::default(), ..AfroConfig::default() };
+                (afro_objective(&cfg)?, batch.windows * batch.pairs, "frame pairs")
+            }
+            Case::Policy => {
+                let cfg = PolicyConfig { points: batch.points, ..PolicyConfig::default() };
+                (policy_objective(&cfg)?, batch.policy_batch, "sequences")
+            }
+        };
         let kind = crate::cmd::device_kind(py)?;
         println!(
             "afro bench parallel on {visible} x {backend} ({kind}), {:?} step, {:?} scaling, compute {:?}, {}",
