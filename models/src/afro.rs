@@ -11,7 +11,7 @@ use crate::dit::{fdm, FdmConfig, FdmKind};
 use crate::encoder::{encode, EncoderConfig};
 use crate::idm::{idm, IdmConfig};
 use crate::transformer::{transformer_fdm, TransformerConfig};
-use crate::vicreg::{vicreg, VicregConfig};
+use crate::vicreg::{covariance_penalty, var_term, vicreg, VicregConfig};
 use afro_dsl::{DType, Dim, Graph, ModelBuilder, Result, SpecError, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -98,6 +98,10 @@ pub struct AfroConfig {
     pub inverse_consistency: bool,
     pub loss: PredictionLoss,
     pub diffusion_steps: usize,
+    /// Beyond the paper: VICReg's variance and covariance terms (its weights and gamma) on the online features
+    /// themselves, times this weight (0: off, AFRO). The teacher targets carry no gradient, so without it nothing
+    /// pushes the encoder's own spread up: the prediction's variance hinge is met by the FDM's noisy input.
+    pub online_vicreg: f64,
 }
 
 impl Default for AfroConfig {
@@ -115,6 +119,7 @@ impl Default for AfroConfig {
             inverse_consistency: true,
             loss: PredictionLoss::Vicreg,
             diffusion_steps: 100,
+            online_vicreg: 0.0,
         }
     }
 }
@@ -251,6 +256,30 @@ fn afro_terms(
         b.add(&l_fwd, &l_bwd)?
     } else {
         l_fwd
+    };
+    let loss = if cfg.online_vicreg > 0.0 {
+        let reg = b.scoped("online_vicreg", |b| {
+            let v = cfg.vicreg.clone();
+            let mut total: Option<Tensor> = None;
+            for z in [z_t, z_tk] {
+                let var = var_term(b, z, &sample_names(z), &v)?;
+                let cov = covariance_penalty(b, z, &sample_names(z))?;
+                let wv = b.scale(&var, v.var_weight)?;
+                let wc = b.scale(&cov, v.cov_weight)?;
+                let t = b.add(&wv, &wc)?;
+                total = Some(match total {
+                    None => t,
+                    Some(acc) => b.add(&acc, &t)?,
+                });
+            }
+            let total = total.expect("two terms");
+            b.scale(&total, 0.5 * cfg.online_vicreg)
+        })?;
+        let shown = b.stop_gradient(&reg)?;
+        b.output("online_vicreg", &shown)?;
+        b.add(&loss, &reg)?
+    } else {
+        loss
     };
     let std = feature_std(b, z_t, &sample_names(z_t))?;
     let teacher_std = feature_std(b, &zbar_t, &sample_names(&zbar_t))?;

@@ -34,7 +34,8 @@ pub struct VicregTerms {
     pub cov: Tensor,
 }
 
-fn var_term(b: &mut ModelBuilder, x: &Tensor, samples: &[&str], cfg: &VicregConfig) -> Result<Tensor> {
+/// mean over features of relu(gamma - sqrt(Var_samples + eps)).
+pub fn var_term(b: &mut ModelBuilder, x: &Tensor, samples: &[&str], cfg: &VicregConfig) -> Result<Tensor> {
     let v = b.reduce(afro_dsl::ReduceKind::Var { ddof: cfg.ddof }, x, samples)?;
     let v = b.shift(&v, cfg.eps)?;
     let std = b.unary(afro_dsl::UnaryOp::Sqrt, &v)?;

@@ -685,3 +685,45 @@ fn window_objective_equals_the_pair_by_pair_loss_and_gradients() {
         Ok(())
     })
 }
+
+#[test]
+fn online_vicreg_gives_the_encoder_a_gradient_where_afro_alone_gives_none() {
+    // With the FDM's adaLN layers zero at init, no gradient reaches the encoder through the forward model at the
+    // first step (the blocks are the identity and ignore the condition). The online VICReg term acts on the
+    // encoder's features directly, so it does; its value is its own output, added to the loss.
+    let base = small_afro();
+    let with_reg = AfroConfig { online_vicreg: 1.0, ..small_afro() };
+    with_py(|py| {
+        let jax = py.import("jax")?;
+        let np = py.import("numpy")?;
+        let params =
+            Model::lower(py, afro_objective(&base).unwrap(), None, LowerOptions::default()).unwrap().init(py, 0)?;
+        let key = py.import("jax.random")?.call_method1("key", (1,))?;
+        let mut encoder_grad = vec![];
+        for cfg in [&base, &with_reg] {
+            let g = afro_objective(cfg).unwrap();
+            let model = Model::lower(py, g.clone(), None, LowerOptions::default()).unwrap();
+            let batch = example_inputs(py, &model, &BTreeMap::from([("B".to_string(), 8)]), 3)?;
+            let lf = afro_lowering::loss_fn(py, g, "loss", LowerOptions::default()).unwrap();
+            let vg = jax.call_method1("value_and_grad", (lf, 0, true))?;
+            let ((loss, aux), grads): ((f64, Bound<PyDict>), Bound<PyDict>) =
+                vg.call1((&params, &batch, &key))?.extract()?;
+            let mut worst = 0f64;
+            for (k, v) in grads.iter() {
+                if k.to_string().starts_with("encoder.") {
+                    worst = worst.max(np.call_method1("abs", (v,))?.call_method0("max")?.extract()?);
+                }
+            }
+            encoder_grad.push(worst);
+            if cfg.online_vicreg > 0.0 {
+                let reg: f64 = aux.get_item("online_vicreg")?.unwrap().extract()?;
+                let rest: f64 = aux.get_item("loss_fwd")?.unwrap().extract::<f64>()?
+                    + aux.get_item("loss_bwd")?.unwrap().extract::<f64>()?;
+                assert!(reg > 0.0 && (loss - rest - reg).abs() < 1e-4 * loss, "loss {loss} = {rest} + {reg}?");
+            }
+        }
+        assert_eq!(encoder_grad[0], 0.0, "AFRO alone at init: {}", encoder_grad[0]);
+        assert!(encoder_grad[1] > 1e-6, "with the online term: {}", encoder_grad[1]);
+        Ok(())
+    })
+}

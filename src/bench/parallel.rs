@@ -114,7 +114,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let batch = a.batch.resolve(&backend);
         let (graph, per, unit) = match a.case {
             Case::Afro => {
-                let cfg = AfroConfig { points: batch.points, encoder: EncoderConfig::default(), ..AfroConfig::default() };
+                let cfg =
+                    AfroConfig { points: batch.points, encoder: EncoderConfig::default(), ..AfroConfig::default() };
                 (afro_objective(&cfg)?, batch.windows * batch.pairs, "frame pairs")
             }
             Case::Policy => {
