@@ -246,9 +246,17 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
         let (p, q) = (&last.params[name], &pre.params[name]);
         assert_eq!(p == q, method == "afro", "{method}: encoder weights frozen = {}", p == q);
         assert!(run.join("pretrain").exists() == (method == "afro"));
+        // The run's encoder against 3 random inits, on the held-out third episode.
+        let probes = afro_report::probes::ProbeReport::load(&run.join("probes.json")).unwrap();
+        assert_eq!((probes.episodes, probes.test_episodes, probes.frames), (3, 1, 60));
+        assert_eq!(probes.random_seeds.len(), 3);
+        assert!(probes.encoders[0].0.starts_with(method), "{:?}", probes.encoders);
+        assert!(probes.encoders[0].1.spread > 0.0 && probes.random.iter().all(|r| r.spread > 0.0));
     }
     let report = std::fs::read_to_string(out.join("report/report.md")).unwrap();
     assert!(report.contains("dial-turn") && report.contains("afro") && report.contains("dp3"), "{report}");
+    assert!(report.contains("Does the encoder know more than a random one?"), "{report}");
+    assert!(report.contains("dp3 (trained) − random") && report.contains("random init (3 seeds)"), "{report}");
     assert!(text(&o).contains("report:"), "{}", text(&o));
     // A checkpoint evaluates on its own, with the settings stored in it.
     let ck = out.join("dial-turn/dp3/seed3/policy/last.safetensors");

@@ -184,10 +184,7 @@ impl<'py> Call<'_, 'py> {
         };
         // The key is the op's rank among the graph's random ops, not its node index, so two graphs that draw the
         // same numbers in the same order (AFRO's pair and window objectives) draw the same values.
-        let ordinal = self.graph.nodes[..node]
-            .iter()
-            .filter(|n| matches!(n.op, Op::RandomNormal { .. } | Op::RandomInt { .. } | Op::Dropout { .. }))
-            .count();
+        let ordinal = self.graph.nodes[..node].iter().filter(|n| n.op.uses_rng()).count();
         self.jx.random.bind(self.py).call_method1("fold_in", (rng, ordinal as u64))
     }
 

@@ -147,3 +147,88 @@ pub fn probe(
         random,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use afro_data::{DatasetInfo, Episode, EpisodeMeta, Shape};
+
+    /// 6 episodes of 30 frames: agent_pos (2-d) a smooth per-episode path, actions its next steps.
+    fn demos() -> Demos {
+        let shape = Shape { points: 1, agent_pos_dim: 2, action_dim: 2 };
+        let episodes: Vec<Episode> = (0..6)
+            .map(|e| {
+                let len = 30;
+                let pos = |t: usize| {
+                    let (e, t) = (e as f32, t as f32);
+                    [(0.3 * t + e).sin() + 0.1 * e, (0.2 * t * (1.0 + 0.1 * e)).cos()]
+                };
+                let agent_pos: Vec<f32> = (0..len).flat_map(pos).collect();
+                let action: Vec<f32> = (0..len).flat_map(|t| pos(t + 1)).collect();
+                Episode {
+                    meta: EpisodeMeta {
+                        index: e,
+                        length: len,
+                        seed: e as u64,
+                        success: true,
+                        tries: 1,
+                        extra: Default::default(),
+                    },
+                    shape,
+                    point_cloud: vec![0.0; len * 3],
+                    agent_pos,
+                    action,
+                    reward: vec![0.0; len],
+                    success: vec![false; len],
+                }
+            })
+            .collect();
+        Demos {
+            info: DatasetInfo::new("dial-turn", 0, "test", 0.0125),
+            shape,
+            episode_file: vec![0; episodes.len()],
+            episodes,
+            files: vec![],
+        }
+    }
+
+    #[test]
+    fn features_that_hold_the_state_score_one_and_noise_scores_nothing() {
+        let d = demos();
+        let spec = ProbeSpec { interval: 3, chunk: 2, lambda: 1e-6 };
+        // Features = [agent_pos, 0]: agent_pos and its change are exact linear reads (R² 1).
+        let exact: Vec<f32> =
+            d.episodes.iter().flat_map(|ep| ep.agent_pos.chunks(2).flat_map(|p| [p[0], p[1], 0.0])).collect();
+        let s = score(&exact, 3, &d, &spec).unwrap();
+        assert!(s.agent_pos.unwrap() > 0.999 && s.state_change.unwrap() > 0.999, "{s:?}");
+        // The action chunk here is the next 2 positions: partly readable from the current one, not exactly.
+        let chunk = s.action_chunk.unwrap();
+        assert!(chunk > 0.0 && chunk < 0.999, "{chunk}");
+        // Per-frame noise carries nothing that generalises to held-out episodes.
+        let mut x = 12345u64;
+        let noise: Vec<f32> = (0..exact.len())
+            .map(|_| {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect();
+        let n = score(&noise, 3, &d, &ProbeSpec { lambda: 1.0, ..spec }).unwrap();
+        assert!(n.agent_pos.unwrap() < 0.1 && n.state_change.unwrap() < 0.1, "{n:?}");
+        // Spread: the mean over dims of the population std; the zero column counts as 0.
+        let col_std = |j: usize| {
+            let v: Vec<f64> = exact.chunks(3).map(|r| r[j] as f64).collect();
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+        };
+        assert!((s.spread - (col_std(0) + col_std(1)) / 3.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn whole_episodes_are_held_out() {
+        assert_eq!((0..10).filter(|&e| is_test_episode(e, 10)).collect::<Vec<_>>(), vec![4, 9]);
+        assert_eq!((0..3).filter(|&e| is_test_episode(e, 3)).collect::<Vec<_>>(), vec![2]);
+        let one = Demos { episodes: demos().episodes[..1].to_vec(), ..demos() };
+        let e = score(&vec![0.0; 30 * 3], 3, &one, &ProbeSpec::default()).unwrap_err().to_string();
+        assert!(e.contains("at least 2 episodes"), "{e}");
+    }
+}
