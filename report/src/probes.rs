@@ -102,27 +102,29 @@ impl ProbeReport {
 
     /// A markdown table: each encoder, the random inits (mean ± std) and each encoder minus that mean.
     pub fn markdown(&self) -> String {
-        let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
-        let mut s = format!(
+        format!(
             "Probes of {} ({} episodes, {} held out, {} frames; state change over k = {}, action chunk of {}):\n\n\
-             | encoder | spread | agent_pos R² | action chunk R² | state change R² |\n|---|---|---|---|---|\n",
-            self.task, self.episodes, self.test_episodes, self.frames, self.spec.interval, self.spec.chunk
-        );
+             | encoder | spread | agent_pos R² | action chunk R² | state change R² |\n|---|---|---|---|---|\n{}",
+            self.task,
+            self.episodes,
+            self.test_episodes,
+            self.frames,
+            self.spec.interval,
+            self.spec.chunk,
+            self.rows("")
+        )
+    }
+
+    /// Table rows, each cell list after `lead` (e.g. "run | "): per encoder its scores and its difference from
+    /// the random inits' mean, then the random inits' mean ± std.
+    fn rows(&self, lead: &str) -> String {
+        let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let summary = self.random_summary();
+        let mut s = String::new();
         for (label, sc) in &self.encoders {
             let cells: Vec<String> = sc.values().iter().map(|(_, v)| fmt(*v)).collect();
-            s += &format!("| {label} | {} |\n", cells.join(" | "));
-        }
-        let summary = self.random_summary();
-        let cells: Vec<String> = summary
-            .iter()
-            .map(|(_, sp)| match (sp.mean, sp.std) {
-                (Some(m), Some(sd)) => format!("{m:.3} ± {sd:.3}"),
-                (m, _) => fmt(m),
-            })
-            .collect();
-        s += &format!("| random init ({} seeds) | {} |\n", self.random.len(), cells.join(" | "));
-        for (label, sc) in &self.encoders {
-            let cells: Vec<String> = sc
+            s += &format!("| {lead}{label} | {} |\n", cells.join(" | "));
+            let diffs: Vec<String> = sc
                 .values()
                 .iter()
                 .zip(&summary)
@@ -131,15 +133,21 @@ impl ProbeReport {
                     _ => "-".into(),
                 })
                 .collect();
-            s += &format!("| {label} − random | {} |\n", cells.join(" | "));
+            s += &format!("| {lead}{label} − random | {} |\n", diffs.join(" | "));
         }
-        s
+        let cells: Vec<String> = summary
+            .iter()
+            .map(|(_, sp)| match (sp.mean, sp.std) {
+                (Some(m), Some(sd)) => format!("{m:.3} ± {sd:.3}"),
+                (m, _) => fmt(m),
+            })
+            .collect();
+        s + &format!("| {lead}random init ({} seeds) | {} |\n", self.random.len(), cells.join(" | "))
     }
 }
 
 /// The report's section: per run, its encoder, the random inits (mean ± std) and the difference, per score.
 pub fn section(runs: &[(String, &ProbeReport)]) -> String {
-    let fmt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
     let mut s = String::from(
         "## Does the encoder know more than a random one?\n\nLinear probes (ridge on standardised frozen features, \
          whole demo episodes held out) of `agent_pos` and of the next executed action chunk from z_t, and of the \
@@ -150,29 +158,46 @@ pub fn section(runs: &[(String, &ProbeReport)]) -> String {
          |---|---|---|---|---|---|\n",
     );
     for (run, p) in runs {
-        let summary = p.random_summary();
-        for (label, sc) in &p.encoders {
-            let cells: Vec<String> = sc.values().iter().map(|(_, v)| fmt(*v)).collect();
-            s += &format!("| {run} | {label} | {} |\n", cells.join(" | "));
-            let diffs: Vec<String> = sc
-                .values()
-                .iter()
-                .zip(&summary)
-                .map(|((_, v), (_, sp))| match (v, sp.mean) {
-                    (Some(v), Some(m)) => format!("{:+.3}", v - m),
-                    _ => "-".into(),
-                })
-                .collect();
-            s += &format!("| {run} | {label} − random | {} |\n", diffs.join(" | "));
-        }
-        let cells: Vec<String> = summary
-            .iter()
-            .map(|(_, sp)| match (sp.mean, sp.std) {
-                (Some(m), Some(sd)) => format!("{m:.3} ± {sd:.3}"),
-                (m, _) => fmt(m),
-            })
-            .collect();
-        s += &format!("| {run} | random init ({} seeds) | {} |\n", p.random.len(), cells.join(" | "));
+        s += &p.rows(&format!("{run} | "));
     }
     s + "\n"
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scores(spread: f64, state: Option<f64>) -> EncoderScores {
+        EncoderScores { spread, agent_pos: Some(0.9), action_chunk: None, state_change: state }
+    }
+
+    #[test]
+    fn the_section_shows_each_encoder_its_difference_and_the_random_inits() {
+        let p = ProbeReport {
+            task: "dial-turn".into(),
+            spec: ProbeSpec::default(),
+            episodes: 10,
+            test_episodes: 2,
+            frames: 1000,
+            encoders: vec![("afro (encoder)".into(), scores(0.5, Some(0.8)))],
+            random_seeds: vec![1, 2],
+            random: vec![scores(0.1, Some(0.6)), scores(0.3, Some(0.8))],
+        };
+        // Random inits: spread 0.2 ± 0.141 (sample std), state change 0.7 ± 0.141; the encoder is 0.3 and 0.1 above.
+        let s = section(&[("dial-turn/afro/seed0".into(), &p)]);
+        assert!(s.contains("| dial-turn/afro/seed0 | afro (encoder) | 0.500 | 0.900 | - | 0.800 |"), "{s}");
+        assert!(s.contains("| dial-turn/afro/seed0 | afro (encoder) − random | +0.300 | +0.000 | - | +0.100 |"), "{s}");
+        assert!(
+            s.contains(
+                "| dial-turn/afro/seed0 | random init (2 seeds) | 0.200 ± 0.141 | 0.900 ± 0.000 | - | 0.700 ± 0.141 |"
+            ),
+            "{s}"
+        );
+        let dir = std::env::temp_dir().join(format!("afro-probes-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        p.save(&dir.join("probes.json")).unwrap();
+        assert_eq!(ProbeReport::load(&dir.join("probes.json")).unwrap(), p);
+        assert!(ProbeReport::load(&dir.join("absent.json")).is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }
