@@ -14,7 +14,8 @@ for name in names:
         continue
     p = json.loads(probes.read_text())
     label, enc = p["encoders"][0]
-    metrics = sorted(out.glob(f"{name}/*/pretrain-afro/seed*/metrics.jsonl"))
+    # A run directory (scripts/measure-pretrain.sh) or a copy of its two files (docs/pretrain-variants/).
+    metrics = sorted(out.glob(f"{name}/*/pretrain-afro/seed*/metrics.jsonl")) or sorted(out.glob(f"{name}/metrics.jsonl"))
     last = json.loads(metrics[0].read_text().splitlines()[-1]) if metrics else {}
     rows.append((name, enc, last))
     random = random or p["random"]
