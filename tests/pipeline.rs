@@ -406,3 +406,32 @@ fn pretrain_on_four_devices_equals_one_device() {
     assert!(text(&o).contains("parallel.devices = 8: 8 devices requested but JAX sees 4"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn ema_timing_before_the_step_leaves_the_teacher_one_step_behind() {
+    // With momentum 0 the teacher is the student it was last updated from: after the step that is the final
+    // student; before the step it is the student the last step started from, which that step then changed.
+    for (timing, same) in [("after_step", true), ("before_step", false)] {
+        let dir = scratch(&format!("ema-{timing}"));
+        let extra = format!("[pretrain.model.ema]\nbase = 0.0\nend = 0.0\ntiming = \"{timing}\"\n");
+        let cfg = write_config(&dir, 1, &extra);
+        let o = afro().args(["pretrain", cfg.to_str().unwrap(), "--quiet"]).output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        let ck = Checkpoint::load(&last_checkpoint(&dir)).unwrap();
+        let mut compared = 0;
+        for (name, t) in &ck.params {
+            let Some(rest) = name.strip_prefix("encoder.") else { continue };
+            let teacher = &ck.params[&format!("target_encoder.{rest}")];
+            let (s, q) = (t.to_f32().unwrap(), teacher.to_f32().unwrap());
+            let worst = s.iter().zip(&q).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            if same {
+                assert_eq!(worst, 0.0, "{timing}: {name} differs from its teacher by {worst}");
+            }
+            compared += (worst > 0.0) as usize;
+        }
+        if !same {
+            assert!(compared > 0, "{timing}: the teacher equals the final student");
+        }
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
