@@ -587,3 +587,15 @@ fn load_many_stacks_files_that_agree() {
     assert!(msg.contains("d.mcap") && msg.contains("shape"), "{msg}");
     assert!(matches!(Demos::load_many(&[]), Err(DataError::NoFiles)));
 }
+
+#[test]
+fn holding_out_keeps_the_first_episodes_and_refuses_to_keep_none() {
+    let (_path, demos) = encoded(&[12, 10, 9]);
+    let kept = demos.without_last(1).unwrap();
+    assert_eq!(kept.episodes.iter().map(|e| e.len()).collect::<Vec<_>>(), vec![12, 10]);
+    assert_eq!(kept.episode_file.len(), 2);
+    assert_eq!(kept.episodes[1], demos.episodes[1]);
+    assert_eq!(demos.without_last(0).unwrap().episodes.len(), 3);
+    let e = demos.without_last(3).unwrap_err().to_string();
+    assert!(e.contains("holding out 3 of 3 episodes"), "{e}");
+}
