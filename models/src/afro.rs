@@ -259,20 +259,16 @@ fn afro_terms(
     };
     let loss = if cfg.online_vicreg > 0.0 {
         let reg = b.scoped("online_vicreg", |b| {
-            let v = cfg.vicreg.clone();
-            let mut total: Option<Tensor> = None;
-            for z in [z_t, z_tk] {
-                let var = var_term(b, z, &sample_names(z), &v)?;
+            let v = &cfg.vicreg;
+            let weighted = |b: &mut ModelBuilder, z: &Tensor| -> Result<Tensor> {
+                let var = var_term(b, z, &sample_names(z), v)?;
                 let cov = covariance_penalty(b, z, &sample_names(z))?;
                 let wv = b.scale(&var, v.var_weight)?;
                 let wc = b.scale(&cov, v.cov_weight)?;
-                let t = b.add(&wv, &wc)?;
-                total = Some(match total {
-                    None => t,
-                    Some(acc) => b.add(&acc, &t)?,
-                });
-            }
-            let total = total.expect("two terms");
+                b.add(&wv, &wc)
+            };
+            let (first, second) = (weighted(b, z_t)?, weighted(b, z_tk)?);
+            let total = b.add(&first, &second)?;
             b.scale(&total, 0.5 * cfg.online_vicreg)
         })?;
         let shown = b.stop_gradient(&reg)?;

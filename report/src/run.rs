@@ -41,7 +41,7 @@ impl Run {
         let eval_path = dir.join("policy").join("eval.jsonl");
         let evals = if eval_path.is_file() { read_evals(&eval_path)? } else { Vec::new() };
         let features = Some(dir.join("features.safetensors")).filter(|p| p.is_file());
-        let probe_path = dir.join("probes.json");
+        let probe_path = dir.join(crate::probes::FILE);
         let probes = if probe_path.is_file() {
             Some(crate::probes::ProbeReport::load(&probe_path).map_err(|msg| ReportError::bad_file(&probe_path, msg))?)
         } else {

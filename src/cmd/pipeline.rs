@@ -227,15 +227,12 @@ pub fn probe(a: ProbeArgs) -> anyhow::Result<()> {
         anyhow::ensure!(path.exists(), "{label}: no checkpoint at {}", path.display());
     }
     let data = demos_of(&s.cfg, &s.task)?;
-    let spec = afro_training::probes::ProbeSpec {
-        interval: a.interval.unwrap_or(s.cfg.pretrain.model.interval),
-        chunk: s.cfg.policy.action_steps,
-        ..Default::default()
-    };
-    let seeds: Vec<u64> = (0..a.random_inits).map(|i| 1000 + i).collect();
+    let mut spec = afro_training::probes::spec_of(&s.cfg);
+    spec.interval = a.interval.unwrap_or(spec.interval);
+    let seeds = afro_training::probes::random_seeds(a.random_inits);
     with_backend(|py| {
         let refs: Vec<(String, &std::path::Path)> = checkpoints.iter().map(|(l, p)| (l.clone(), p.as_path())).collect();
-        let report = afro_training::probes::probe(py, s.cfg.encoder(), &data.demos, &refs, None, &seeds, &spec)?;
+        let report = afro_training::probes::probe(py, s.cfg.encoder(), &data.demos, &refs, &seeds, &spec)?;
         println!("{}", report.markdown());
         if let Some(out) = &a.out {
             report.save(out)?;

@@ -95,6 +95,11 @@ impl FrameEncoder {
     }
 }
 
+/// Every (episode, step) of the demos, in order.
+pub fn all_frames(demos: &Demos) -> Vec<(usize, usize)> {
+    demos.episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect()
+}
+
 /// The normaliser a checkpoint was trained with.
 pub fn checkpoint_normalizer(ck: &Checkpoint) -> anyhow::Result<Normalizer> {
     serde_json::from_str(&ck.meta.normalizer).context("the checkpoint's normaliser")
@@ -113,8 +118,7 @@ pub fn write(
     let frames = FrameEncoder::new(py, encoder, demos.shape.points)?;
     let params = frames.checkpoint_params(py, &ck, policy_checkpoint)?;
     // Evenly spaced (episode, frame) picks.
-    let all: Vec<(usize, usize)> =
-        demos.episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect();
+    let all = all_frames(demos);
     let stride = all.len().div_ceil(max_frames.max(1)).max(1);
     let picks: Vec<(usize, usize)> = all.into_iter().step_by(stride).collect();
     let features = frames.encode(py, &params, demos, &norm, &picks)?;

@@ -175,14 +175,15 @@ pub fn run(
     let graph = policy_objective(&pc)?;
     let parallel = stage::parallel(py, cfg)?;
     stage::check_split(&parallel, "policy.batch", p.batch)?;
-    stage::check_split(&parallel, "policy.eval_batch", p.eval_batch)?;
+    // No batch wider than the episodes it runs (as `afro eval` does); that batch must split over the devices.
+    let eval_batch = p.eval_batch.min(p.eval_episodes);
+    stage::check_split(&parallel, "policy.eval_batch", eval_batch)?;
     let mut train = TrainStep::new(py, graph.clone(), "loss", &stage::optimizer(&p.optim, total, groups), opts)?;
     train.distribute(py, &parallel)?;
     let init = Model::lower(py, graph, Some(&["loss"]), opts)?;
     let settings = ActSettings {
         task,
-        // No batch wider than the episodes it runs (as `afro eval` does).
-        batch: p.eval_batch.min(p.eval_episodes),
+        batch: eval_batch,
         action_steps: p.action_steps,
         max_steps: p.eval_max_steps,
         success_steps: p.success_steps,

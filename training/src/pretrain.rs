@@ -150,6 +150,7 @@ pub fn run(
     let mut window_start = Instant::now();
     let mut window_steps = 0u64;
     let rngs = stage::StepRng::new(py, seed)?;
+    let before = model_cfg.ema.timing == EmaTiming::BeforeStep;
     for epoch in first_epoch..p.epochs {
         let momentum = model_cfg.ema.momentum(epoch as usize);
         let m = py.import("jax.numpy")?.call_method1("float32", (momentum,))?;
@@ -167,7 +168,6 @@ pub fn run(
             }
             batches.recycle(batch);
             let rng = rngs.at(step)?;
-            let before = model_cfg.ema.timing == EmaTiming::BeforeStep;
             if before {
                 params = ema.bind(py).call1((params, &m)).map_err(describe)?;
             }

@@ -10,9 +10,9 @@
 //! near copies, and an interleaved split would let any injective feature map interpolate.
 
 use crate::checkpoint::Checkpoint;
+use crate::config::RunConfig;
 use crate::dataset::Demos;
-use crate::features::{checkpoint_normalizer, FrameEncoder};
-use crate::normalize::Normalizer;
+use crate::features::{all_frames, checkpoint_normalizer, FrameEncoder};
 use afro_models::encoder::EncoderConfig;
 use afro_report::probe::linear_probe_split;
 pub use afro_report::probes::{EncoderScores, ProbeReport, ProbeSpec, Spread};
@@ -92,21 +92,23 @@ pub fn spread(features: &[f32], dim: usize) -> f64 {
     total / dim as f64
 }
 
-/// Every (episode, step) of the demos, in order.
-pub fn all_frames(demos: &Demos) -> Vec<(usize, usize)> {
-    demos.episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect()
+/// The probes a run config implies: the state change over its pretraining interval, its executed action chunk.
+pub fn spec_of(cfg: &RunConfig) -> ProbeSpec {
+    ProbeSpec { interval: cfg.pretrain.model.interval, chunk: cfg.policy.action_steps, ..Default::default() }
+}
+
+/// The seeds of `n` random inits (1000, 1001, ...: apart from the seeds training uses).
+pub fn random_seeds(n: u64) -> Vec<u64> {
+    (0..n).map(|i| 1000 + i).collect()
 }
 
 /// Probes the encoders of `checkpoints` (label, path; pretraining or policy checkpoints with `encoder.*`), each
-/// under its own normaliser, and `random_seeds` random inits of `encoder` under `norm` (default: the first
-/// checkpoint's).
-#[allow(clippy::too_many_arguments)]
+/// under its own normaliser, and `random_seeds` random inits of `encoder` under the first checkpoint's.
 pub fn probe(
     py: Python<'_>,
     encoder: &EncoderConfig,
     demos: &Demos,
     checkpoints: &[(String, &Path)],
-    norm: Option<Normalizer>,
     random_seeds: &[u64],
     spec: &ProbeSpec,
 ) -> anyhow::Result<ProbeReport> {
@@ -116,11 +118,8 @@ pub fn probe(
         .iter()
         .map(|(label, path)| Ok((label.clone(), Checkpoint::load(path)?, *path)))
         .collect::<anyhow::Result<_>>()?;
-    let norm = match (norm, loaded.first()) {
-        (Some(n), _) => n,
-        (None, Some((_, ck, _))) => checkpoint_normalizer(ck)?,
-        (None, None) => anyhow::bail!("probes need a checkpoint or a normaliser"),
-    };
+    let Some((_, first, _)) = loaded.first() else { anyhow::bail!("probes need at least one checkpoint") };
+    let norm = checkpoint_normalizer(first)?;
     let mut encoders = Vec::new();
     for (label, ck, path) in &loaded {
         // Each trained encoder sees its frames as it was trained on them.

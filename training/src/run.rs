@@ -88,12 +88,10 @@ pub fn ensure_pretrain(
     }
 }
 
-/// One (task, method, seed): pretraining if the method has one, the policy with its evaluations, summary.json.
-/// The run directory's probe scores (`afro_report::probes::ProbeReport`).
-pub const PROBES: &str = "probes.json";
 /// Random inits the run's encoder is compared with.
-const PROBE_RANDOM_SEEDS: [u64; 3] = [1000, 1001, 1002];
+const PROBE_RANDOM_INITS: u64 = 3;
 
+/// One (task, method, seed): pretraining if the method has one, the policy with its evaluations, summary.json.
 pub fn run_one(
     py: Python<'_>,
     cfg: &RunConfig,
@@ -154,22 +152,16 @@ pub fn run_one(
             .with_context(|| format!("encoder features for {}", features.display()))?;
     }
     // The encoder against random inits of its architecture (the report's "did pretraining help" table).
-    let probes = run_dir.join(PROBES);
+    let probes = run_dir.join(afro_report::probes::FILE);
     if afro_report::probes::ProbeReport::load(&probes).is_err() && demos.episodes.len() >= 2 {
-        let spec = crate::probes::ProbeSpec {
-            interval: cfg.pretrain.model.interval,
-            chunk: cfg.policy.action_steps,
-            ..Default::default()
-        };
         let label = format!("{method} ({})", if m.pretrain == Pretraining::None { "trained" } else { "encoder" });
         let report = crate::probes::probe(
             py,
             cfg.encoder(),
             demos,
             &[(label, encoder_checkpoint.as_path())],
-            None,
-            &PROBE_RANDOM_SEEDS,
-            &spec,
+            &crate::probes::random_seeds(PROBE_RANDOM_INITS),
+            &crate::probes::spec_of(cfg),
         )
         .with_context(|| format!("encoder probes for {}", probes.display()))?;
         report.save(&probes).with_context(|| format!("writing {}", probes.display()))?;
