@@ -223,10 +223,11 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
          log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n",
     );
     let c = cfg.to_str().unwrap();
-    let o = afro().args(["run", c, "--quiet", "-s", "methods=[\"afro\", \"dp3\"]"]).output().unwrap();
+    let o =
+        afro().args(["run", c, "--quiet", "-s", "methods=[\"afro\", \"dp3\", \"random-frozen\"]"]).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let out = dir.join("out");
-    for method in ["afro", "dp3"] {
+    for method in ["afro", "dp3", "random-frozen"] {
         let run = out.join("dial-turn").join(method).join("seed3");
         let summary: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
@@ -240,7 +241,7 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
         }
         let last = Checkpoint::load(&run.join("policy/last.safetensors")).unwrap();
         assert_eq!((last.meta.kind.as_str(), last.meta.epoch), ("policy", 2));
-        // The frozen AFRO encoder is the pretrained one; DP3 trains its own.
+        // The frozen AFRO encoder is the pretrained one; DP3 trains its own; the control keeps a random init.
         let pre = Checkpoint::load(&last_checkpoint(&dir)).unwrap();
         let name = "encoder.mlp.0.weight";
         let (p, q) = (&last.params[name], &pre.params[name]);
@@ -251,6 +252,9 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
         assert_eq!((probes.episodes, probes.test_episodes, probes.frames), (3, 1, 60));
         assert_eq!(probes.random_seeds.len(), 3);
         assert!(probes.encoders[0].0.starts_with(method), "{:?}", probes.encoders);
+        if method == "random-frozen" {
+            assert_eq!(probes.encoders[0].0, "random-frozen (random init)");
+        }
         assert!(probes.encoders[0].1.spread > 0.0 && probes.random.iter().all(|r| r.spread > 0.0));
     }
     let report = std::fs::read_to_string(out.join("report/report.md")).unwrap();

@@ -594,13 +594,31 @@ impl<'py> Call<'_, 'py> {
         } else {
             a[1].clone()
         };
+        // As K strided slices of the padded (and, for a transposed conv, stride-dilated) input and one
+        // contraction over (channel, tap), not lax.conv_general_dilated: XLA's CPU convolution is pathological
+        // when the sequence is not much longer than the kernel (the U-Net's deepest level, length 4 with kernel
+        // 5: 44 ms against 2 ms as a contraction at batch 32, 256 channels), and the contraction costs the same
+        // FLOPs on every backend.
+        let (n, c, h) = (lead, xs[r - 2] as i64, xs[r - 1] as i64);
+        let taps = shape_of(&w)?[2] as i64;
+        let zero = self.jnp("zeros")?.call1(((), x3.getattr("dtype")?))?;
+        let dilate = lhs_dilation as i64 - 1;
+        let config = PyList::new(py, [(0i64, 0i64, 0i64), (0, 0, 0), (pad.0, pad.1, dilate)])?;
+        let xp = self.lax("pad")?.call1((&x3, zero, config))?;
+        let span = (h - 1) * (dilate + 1) + 1 + pad.0 + pad.1;
+        let reach = (taps - 1) * rhs_dilation as i64;
+        let out_len = (span - reach - 1) / stride as i64 + 1;
+        let mut cols = Vec::with_capacity(taps as usize);
+        for k in 0..taps {
+            let start = k * rhs_dilation as i64;
+            let end = start + (out_len - 1) * stride as i64 + 1;
+            let col = self.lax("slice")?.call1((&xp, (0, 0, start), (n as i64, c, end), (1, 1, stride)))?;
+            cols.push(col);
+        }
         let kw = PyDict::new(py);
-        kw.set_item("window_strides", (stride,))?;
-        kw.set_item("padding", PyList::new(py, [(pad.0, pad.1)])?)?;
-        kw.set_item("lhs_dilation", (lhs_dilation,))?;
-        kw.set_item("rhs_dilation", (rhs_dilation,))?;
-        kw.set_item("dimension_numbers", ("NCH", "OIH", "NCH"))?;
-        let mut y = self.lax("conv_general_dilated")?.call((x3, w), Some(&kw))?;
+        kw.set_item("axis", 2)?;
+        let cols = self.jnp("stack")?.call((PyList::new(py, cols)?,), Some(&kw))?;
+        let mut y = self.jnp("einsum")?.call1(("nckl,ock->nol", cols, w))?;
         if let Some(bias) = a.get(2) {
             y = y.add(self.jnp("reshape")?.call1((*bias, (-1, 1)))?)?;
         }

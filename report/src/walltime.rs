@@ -1,8 +1,19 @@
-//! Stage wall times from each summary.json, one row per run.
+//! Stage wall times from each summary.json, one row per run, and a last row with what the runs took together.
 
 use crate::markdown::{duration, table, MISSING};
 use crate::run::Run;
-use crate::summary::stage_order;
+use crate::summary::{stage_order, Summary};
+use std::collections::HashSet;
+
+/// What a stage's work is shared by: a task's demos serve all its runs, and its pretraining every method and
+/// run of the same seed; every other stage is the run's own. The total counts each shared piece once.
+fn shared_key(stage: &str, s: &Summary) -> (String, String, Option<u64>, Option<String>) {
+    match stage {
+        "demos" => (stage.into(), s.task.clone(), None, None),
+        "pretrain" => (stage.into(), s.task.clone(), Some(s.seed), None),
+        _ => (stage.into(), s.task.clone(), Some(s.seed), Some(s.method.clone())),
+    }
+}
 
 pub fn section(runs: &[&Run]) -> String {
     let mut stages: Vec<&str> = runs.iter().flat_map(|r| r.summary.stages.iter().map(|(n, _)| n.as_str())).collect();
@@ -12,6 +23,7 @@ pub fn section(runs: &[&Run]) -> String {
     header.extend(stages.iter().map(|s| s.to_string()));
     header.push("Total".into());
     let mut sums = vec![0.0; stages.len()];
+    let mut counted = HashSet::new();
     let mut rows = Vec::new();
     for r in runs {
         let s = &r.summary;
@@ -19,7 +31,9 @@ pub fn section(runs: &[&Run]) -> String {
         for (i, stage) in stages.iter().enumerate() {
             match s.stages.iter().find(|(n, _)| n == stage) {
                 Some((_, secs)) => {
-                    sums[i] += secs;
+                    if counted.insert(shared_key(stage, s)) {
+                        sums[i] += secs;
+                    }
                     row.push(duration(*secs));
                 }
                 None => row.push(MISSING.into()),
@@ -33,5 +47,50 @@ pub fn section(runs: &[&Run]) -> String {
     total.extend(sums.iter().map(|s| duration(*s)));
     total.push(duration(sums.iter().fold(0.0, |a, b| a + b)));
     rows.push(total);
-    format!("## Stage wall time\n\n{}\n", table(&header, &rows))
+    format!(
+        "## Stage wall time\n\nA run's row includes the demos and pretraining it shares with the task's other runs; the last \
+         row counts each of those once.\n\n{}\n",
+        table(&header, &rows)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::summary::Difficulty;
+
+    fn run(task: &str, method: &str, seed: u64, stages: &[(&str, f64)]) -> Run {
+        Run {
+            dir: format!("{task}/{method}/seed{seed}").into(),
+            summary: Summary {
+                task: task.into(),
+                difficulty: Difficulty::Easy,
+                method: method.into(),
+                seed,
+                stages: stages.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
+            },
+            evals: vec![],
+            pretrain: None,
+            policy: None,
+            features: None,
+            probes: None,
+        }
+    }
+
+    #[test]
+    fn the_total_counts_shared_demos_and_pretraining_once() {
+        let runs = [
+            run("a", "afro", 0, &[("demos", 90.0), ("pretrain", 40.0), ("policy", 200.0)]),
+            run("a", "afro-finetune", 0, &[("demos", 90.0), ("pretrain", 40.0), ("policy", 100.0)]),
+            run("a", "dp3", 0, &[("demos", 90.0), ("policy", 250.0)]),
+            run("a", "afro", 1, &[("demos", 90.0), ("pretrain", 30.0), ("policy", 210.0)]),
+            run("b", "dp3", 0, &[("demos", 60.0), ("policy", 300.0)]),
+        ];
+        let text = section(&runs.iter().collect::<Vec<_>>());
+        let last = text.lines().rev().find(|l| l.starts_with("| **all runs**")).unwrap();
+        // demos 90 + 60 = 2m 30s; pretrain 40 + 30 = 70 s; policy 200 + 100 + 250 + 210 + 300 = 1060 s; sum 1280 s.
+        assert_eq!(last, "| **all runs** |  |  | 2m 30s | 1m 10s | 17m 40s | 21m 20s |", "{text}");
+        // Each run's own row still shows what it waited for.
+        assert!(text.contains("| a | dp3 | 0 | 1m 30s | — | 4m 10s | 5m 40s |"), "{text}");
+    }
 }

@@ -376,6 +376,30 @@ def test_conv_transpose1d_padding_beyond_kernel():
     assert_close(run(b)["y"], ref, CONV_TOL)
 
 
+# The lowering builds convolutions from K strided slices and one contraction (XLA's CPU convolution is slow
+# when the sequence is not much longer than the kernel); these are the cases it must get right beyond the above.
+@pytest.mark.parametrize("length,kernel,stride,padding", [(4, 5, 1, 2), (2, 5, 1, 2), (1, 3, 1, 1), (5, 5, 2, 0)])
+def test_conv1d_on_sequences_near_the_kernel_length(length, kernel, stride, padding):
+    b = build([{"name": "c", "op": "conv1d", "input": "x", "out": "c:4", "kernel": kernel, "stride": stride,
+                "padding": padding, "out_length": "len2"}], {"x": ["batch:B", "ch:3", f"len:{length}"]}, "c")
+    ref = _conv1d(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding)
+    out = run(b)["y"]
+    assert out.shape == ref.shape
+    assert_close(out, ref, CONV_TOL)
+
+
+@pytest.mark.parametrize("length,kernel,stride,padding,output_padding", [(1, 4, 2, 1, 0), (2, 5, 1, 2, 0), (2, 4, 2, 1, 1)])
+def test_conv_transpose1d_on_short_sequences(length, kernel, stride, padding, output_padding):
+    b = build([{"name": "c", "op": "conv_transpose1d", "input": "x", "out": "c:4", "kernel": kernel,
+                "stride": stride, "padding": padding, "output_padding": output_padding, "out_length": "len2"}],
+              {"x": ["batch:B", "ch:3", f"len:{length}"]}, "c")
+    ref = _conv_transpose1d(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding,
+                            output_padding)
+    out = run(b)["y"]
+    assert out.shape == ref.shape
+    assert_close(out, ref, CONV_TOL)
+
+
 # ----------------------------------------------------------------------------------------------------
 # attention (explicit per-head loops)
 # ----------------------------------------------------------------------------------------------------

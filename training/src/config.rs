@@ -23,7 +23,7 @@ pub struct RunConfig {
     pub demos: DemosConfig,
     pub pretrain: PretrainConfig,
     pub policy: PolicyStageConfig,
-    /// Methods beyond the built-in ones (`afro`, `afro-finetune`, `dp3`), or redefinitions of them.
+    /// Methods beyond the built-in ones (`afro`, `afro-finetune`, `dp3`, `random-frozen`), or redefinitions of them.
     pub method: BTreeMap<String, MethodConfig>,
     /// Tasks whose episodes come from an existing MCAP file (`afro ingest depth`, `afro import dp3`) instead of
     /// the scripted experts: task name -> file. Such a task needs no simulator unless a policy is trained.
@@ -288,9 +288,10 @@ impl RunConfig {
                 bail!("method `{m}` has no pretraining, so with stop_after = \"pretrain\" it would do nothing");
             }
             match (c.pretrain, c.encoder) {
-                (Pretraining::None, EncoderMode::Frozen | EncoderMode::Finetune) => bail!(
-                    "method `{m}`: encoder = \"{}\" needs a pretrained encoder, but pretrain = \"none\"",
-                    if c.encoder == EncoderMode::Frozen { "frozen" } else { "finetune" }
+                // (pretrain = "none" with a frozen encoder is the random-init control, `random-frozen`.)
+                (Pretraining::None, EncoderMode::Finetune) => bail!(
+                    "method `{m}`: encoder = \"finetune\" needs a pretrained encoder, but pretrain = \"none\" (a \
+                     trained encoder from its random init is encoder = \"scratch\")"
                 ),
                 (Pretraining::Afro, EncoderMode::Scratch) => bail!(
                     "method `{m}`: encoder = \"scratch\" trains the encoder from its initialisation, so pretrain = \
@@ -360,8 +361,11 @@ impl RunConfig {
             "afro" => MethodConfig { pretrain: Pretraining::Afro, encoder: EncoderMode::Frozen },
             "afro-finetune" => MethodConfig { pretrain: Pretraining::Afro, encoder: EncoderMode::Finetune },
             "dp3" => MethodConfig { pretrain: Pretraining::None, encoder: EncoderMode::Scratch },
+            // AFRO's control: the same frozen-encoder policy on an encoder left at its random init.
+            "random-frozen" => MethodConfig { pretrain: Pretraining::None, encoder: EncoderMode::Frozen },
             other => bail!(
-                "method `{other}` is neither built in (afro, afro-finetune, dp3) nor defined in a [method.{other}] table"
+                "method `{other}` is neither built in (afro, afro-finetune, dp3, random-frozen) nor defined in a \
+                 [method.{other}] table"
             ),
         })
     }
@@ -478,6 +482,13 @@ mod tests {
         assert_eq!(cfg.method_config("afro").unwrap().encoder, EncoderMode::Frozen);
         assert_eq!(cfg.method_config("mine").unwrap().encoder, EncoderMode::Finetune);
         assert_eq!(cfg.method_config("dp3").unwrap().pretrain, Pretraining::None);
+        let control = cfg.method_config("random-frozen").unwrap();
+        assert_eq!((control.pretrain, control.encoder), (Pretraining::None, EncoderMode::Frozen));
+        assert!(RunConfig::parse("methods = [\"random-frozen\"]\n", &[]).is_ok());
+        let e = RunConfig::parse("methods = [\"m\"]\n[method.m]\npretrain = \"none\"\nencoder = \"finetune\"\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("needs a pretrained encoder"), "{e}");
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! evaluations: `last.safetensors` (parameters, optimiser state, step) and `best.safetensors` (highest success).
 
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
-use crate::config::{MethodConfig, PolicyStageConfig, RunConfig};
+use crate::config::{MethodConfig, PolicyStageConfig, Pretraining, RunConfig};
 use crate::dataset::Demos;
 use crate::metrics::MetricsLog;
 use crate::normalize::{Limits, Normalizer};
@@ -128,8 +128,9 @@ pub fn run(
     let pc = model_config(cfg, demos, method.encoder);
     match (method.encoder, encoder_from) {
         (EncoderMode::Scratch, Some(_)) => bail!("encoder mode scratch does not start from a pretrained encoder"),
-        (EncoderMode::Frozen | EncoderMode::Finetune, None) => {
-            bail!("encoder mode {:?} needs a pretrained encoder", method.encoder)
+        (EncoderMode::Finetune, None) => bail!("encoder mode finetune needs a pretrained encoder"),
+        (EncoderMode::Frozen, None) if method.pretrain != Pretraining::None => {
+            bail!("encoder mode frozen with pretrain = {:?} needs its pretrained encoder", method.pretrain)
         }
         _ => {}
     }

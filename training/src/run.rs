@@ -10,6 +10,7 @@
 use crate::config::{Pretraining, RunConfig, StopAfter};
 use crate::dataset::Demos;
 use crate::demos::DemoSettings;
+use afro_models::policy::EncoderMode;
 use anyhow::{bail, Context};
 use pyo3::Python;
 use serde_json::json;
@@ -154,7 +155,12 @@ pub fn run_one(
     // The encoder against random inits of its architecture (the report's "did pretraining help" table).
     let probes = run_dir.join(afro_report::probes::FILE);
     if afro_report::probes::ProbeReport::load(&probes).is_err() && demos.episodes.len() >= 2 {
-        let label = format!("{method} ({})", if m.pretrain == Pretraining::None { "trained" } else { "encoder" });
+        let what = match (m.pretrain, m.encoder) {
+            (Pretraining::None, EncoderMode::Frozen) => "random init",
+            (Pretraining::None, _) => "trained",
+            _ => "encoder",
+        };
+        let label = format!("{method} ({what})");
         let report = crate::probes::probe(
             py,
             cfg.encoder(),
