@@ -225,7 +225,7 @@ pub fn run(
     let norm_json = serde_json::to_string(&norm)?;
     let bar = stage::progress(total, "policy", quiet);
     bar.set_position(step);
-    let (mut window_start, mut window_steps) = (Instant::now(), 0u64);
+    let mut throughput = stage::Throughput::default();
     let shapes = sampler.shapes(p.batch);
     let rngs = stage::StepRng::new(py, seed)?;
     for epoch in first_epoch..p.epochs {
@@ -242,16 +242,17 @@ pub fn run(
                 train.step(py, params, opt_state, inputs.as_any(), &rng).map_err(describe)?;
             (params, opt_state) = (new_params, new_state);
             step += 1;
-            window_steps += 1;
             bar.inc(1);
-            if step % p.log_every == 0 || step % steps_per_epoch == 0 {
+            let logs_now = step % p.log_every == 0 || step % steps_per_epoch == 0;
+            throughput.step(logs_now);
+            if logs_now {
                 let values = stage::scalars(&metrics).map_err(describe)?;
                 let loss = stage::finite_loss(&values);
                 if !loss.is_finite() {
                     bar.abandon();
                     return Err(stage::non_finite(dir, "policy", loss, step, epoch));
                 }
-                let rate = (window_steps * p.batch as u64) as f64 / window_start.elapsed().as_secs_f64();
+                let rate = throughput.take(p.batch);
                 let mut rec = Map::new();
                 rec.insert("step".into(), step.into());
                 rec.insert("epoch".into(), epoch.into());
@@ -261,7 +262,6 @@ pub fn run(
                 rec.insert("samples_per_s".into(), rate.into());
                 log.write(&rec)?;
                 bar.set_message(format!("loss {loss:.4} {rate:.0} samples/s"));
-                (window_start, window_steps) = (Instant::now(), 0);
             }
         }
         let done = epoch + 1;
@@ -313,6 +313,7 @@ pub fn run(
             ("done", (done == p.epochs).to_string()),
         ];
         stage::save(dir, "last.safetensors", meta(extra), &params, Some(&opt_state))?;
+        throughput.restart(); // the evaluation and the checkpoints are not training
     }
     bar.finish();
     Ok(Outcome {

@@ -147,8 +147,7 @@ pub fn run(
         extra: extra.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
     };
     let mut last_loss = f64::NAN;
-    let mut window_start = Instant::now();
-    let mut window_steps = 0u64;
+    let mut throughput = stage::Throughput::default();
     let rngs = stage::StepRng::new(py, seed)?;
     let before = model_cfg.ema.timing == EmaTiming::BeforeStep;
     for epoch in first_epoch..p.epochs {
@@ -176,17 +175,18 @@ pub fn run(
             params = if before { new_params } else { ema.bind(py).call1((new_params, &m)).map_err(describe)? };
             opt_state = new_state;
             step += 1;
-            window_steps += 1;
             bar.inc(1);
             let last_of_epoch = step % steps_per_epoch == 0;
-            if step % p.log_every == 0 || last_of_epoch {
+            let logs_now = step % p.log_every == 0 || last_of_epoch;
+            throughput.step(logs_now);
+            if logs_now {
                 let values = stage::scalars(&metrics).map_err(describe)?;
                 let loss = stage::finite_loss(&values);
                 if !loss.is_finite() {
                     bar.abandon();
                     return Err(stage::non_finite(dir, "pretrain", loss, step, epoch));
                 }
-                let rate = (window_steps * pairs as u64) as f64 / window_start.elapsed().as_secs_f64();
+                let rate = throughput.take(pairs);
                 let mut rec = Map::new();
                 rec.insert("step".into(), step.into());
                 rec.insert("epoch".into(), epoch.into());
@@ -197,7 +197,6 @@ pub fn run(
                 rec.insert("pairs_per_s".into(), rate.into());
                 log.write(&rec)?;
                 bar.set_message(format!("loss {loss:.4} {rate:.0} pairs/s"));
-                (window_start, window_steps) = (Instant::now(), 0);
                 epoch_loss += loss;
                 epoch_logged += 1;
                 last_loss = loss;
@@ -226,6 +225,7 @@ pub fn run(
             ];
             stage::save(dir, "last.safetensors", meta(step, done, extra), &params, Some(&opt_state))?;
         }
+        throughput.restart(); // checkpoint writes are not training
     }
     bar.finish();
     seconds_before += started.elapsed().as_secs_f64();

@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 use std::path::Path;
+use std::time::Instant;
 
 /// AdamW with warm-up then cosine decay to 0 over the stage's `total_steps`.
 pub fn optimizer(o: &OptimConfig, total_steps: u64, groups: Vec<ParamGroup>) -> OptimizerSpec {
@@ -201,4 +202,70 @@ pub fn restore<'py>(
     let like = train.init_state(py, &params)?;
     let state = checkpoint::leaves_to_py(&like, &ck.opt_state)?;
     Ok((params, state))
+}
+
+/// Training throughput between two logs. What is not a training step stays out of it: a stage's first step (its
+/// trace and compile) restarts the clock instead of counting, unless it is logged at once, and so does whatever
+/// the loop does between steps that the caller marks with [`Throughput::restart`] (an evaluation).
+pub struct Throughput {
+    since: Instant,
+    steps: u64,
+    first: bool,
+}
+
+impl Default for Throughput {
+    fn default() -> Self {
+        Throughput { since: Instant::now(), steps: 0, first: true }
+    }
+}
+
+impl Throughput {
+    /// After each step; `logs_now`: this step is logged (then even a first step counts, so the rate exists).
+    pub fn step(&mut self, logs_now: bool) {
+        if std::mem::take(&mut self.first) && !logs_now {
+            self.restart();
+        } else {
+            self.steps += 1;
+        }
+    }
+
+    pub fn restart(&mut self) {
+        (self.since, self.steps) = (Instant::now(), 0);
+    }
+
+    /// Items (samples, pairs) per second since the clock last started; restarts it.
+    pub fn take(&mut self, items_per_step: usize) -> f64 {
+        let rate = (self.steps * items_per_step as u64) as f64 / self.since.elapsed().as_secs_f64();
+        self.restart();
+        rate
+    }
+}
+
+#[cfg(test)]
+mod throughput_tests {
+    use super::Throughput;
+    use std::time::Duration;
+
+    #[test]
+    fn the_first_step_and_restarts_stay_out_of_the_rate() {
+        let mut t = Throughput::default();
+        std::thread::sleep(Duration::from_millis(200)); // the "compile" of the first step
+        t.step(false);
+        for _ in 0..4 {
+            std::thread::sleep(Duration::from_millis(10));
+            t.step(false);
+        }
+        // 4 steps of 8 items in ~40 ms: ~800/s; counting the first step and its 200 ms would give ~167/s.
+        let rate = t.take(8);
+        assert!(rate > 400.0, "{rate}");
+        std::thread::sleep(Duration::from_millis(200)); // an evaluation
+        t.restart();
+        std::thread::sleep(Duration::from_millis(10));
+        t.step(true);
+        assert!(t.take(8) > 200.0);
+        // A first step that is logged at once counts (one step in the window).
+        let mut t = Throughput::default();
+        t.step(true);
+        assert!(t.take(1) > 0.0);
+    }
 }
