@@ -130,7 +130,7 @@ def farthest_point_sample(points: jax.Array, valid: jax.Array, k: int) -> jax.Ar
 
     first = jnp.argmax(valid).astype(jnp.int32)
     # Invalid points start at -inf and stay there (min with a distance keeps -inf), so they are never chosen.
-    dist = jnp.minimum(jnp.where(valid, jnp.array(jnp.inf, points.dtype), -jnp.inf), dist_to(first))
+    dist = jnp.where(valid, jnp.array(jnp.inf, points.dtype), -jnp.inf)
 
     def body(i, carry):
         idx, dist = carry
@@ -138,9 +138,7 @@ def farthest_point_sample(points: jax.Array, valid: jax.Array, k: int) -> jax.Ar
         return idx.at[i].set(jnp.argmax(dist).astype(jnp.int32)), dist
 
     idx = jnp.zeros(k, jnp.int32).at[0].set(first)
-    if k > 1:
-        idx = idx.at[1].set(jnp.argmax(dist).astype(jnp.int32))
-    idx, _ = jax.lax.fori_loop(2, k, body, (idx, dist))
+    idx, _ = jax.lax.fori_loop(1, k, body, (idx, dist))
     return idx
 
 
