@@ -5,8 +5,9 @@
 #   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
 #     carry .device-p0  -> device-gpu.sh receive     (part 0 stays on the machine as an ignored path)
 #     (MetaWorld jobs only: carry .device-p2 -> device-gpu.sh receive; Warp's CPU compiler and metaworld)
-#     carry .device-p1 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
-#     then device-gpu.sh bench | parallel | protocol TASK (these need .device-p2)
+#     carry .device-p1 + .device-p3 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs
+#     the afro wheel; .device-p3 is the MetaWorld archive's second part)
+#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need .device-p2/p3)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)
@@ -43,10 +44,14 @@ case $what in
       tar -cf - "${extra[@]/#/--exclude=}" site | xz -7 -T2 > core.tar.xz
       tar -cf - "${extra[@]}" | xz -7 -T2 > extra.tar.xz
     )
-    split -b 58M -d "$stage/core.tar.xz" "$stage/xzpart"
-    [ ! -e "$stage/xzpart02" ] || { echo "the core archive needs more than two parts" >&2; exit 1; }
-    for i in 0 1 2; do rm -rf ".device-p$i" && mkdir -p ".device-p$i"; done
-    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/ && mv "$stage/extra.tar.xz" .device-p2/
+    # 48 MiB parts: a call carries at most 64 MiB with the working tree (~9 MiB). The extra archive's small
+    # second part goes with part 1 and .device in the setup call.
+    split -b 48M -d "$stage/core.tar.xz" "$stage/xzpart"
+    split -b 48M -d "$stage/extra.tar.xz" "$stage/extrapart"
+    [ ! -e "$stage/xzpart02" ] && [ ! -e "$stage/extrapart02" ] || { echo "an archive needs more than two parts" >&2; exit 1; }
+    for i in 0 1 2 3; do rm -rf ".device-p$i" && mkdir -p ".device-p$i"; done
+    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/
+    mv "$stage/extrapart00" .device-p2/ && mv "$stage/extrapart01" .device-p3/
     ls -la .device-p*
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
     py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"  # the project's venv (not the device's home)
@@ -64,6 +69,15 @@ case $what in
     for d in "$stage"/aot/*/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done  # CPU builds
     tar -C "$stage/aot" -cf - warp-adroit-door warp-adroit-pen | xz -9 -T2 > .device/warp-cache.tar.xz
     ls -la .device/warp-cache.tar.xz
+    # The same for the MetaWorld tasks (physics and point-cloud renderer at the demos' and evaluation's batch
+    # sizes) into one cache: most modules are shared, so the 14 tasks take ~20 MB (1.3 MB compressed).
+    mapfile -t mw < <(sed -n '/^tasks = \[/,/^\]/p' configs/paper.toml | grep -o '"[a-z-]*"' | tr -d '"')
+    WARP_CACHE_PATH="$stage/aot-mw" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "${mw[@]}" \
+      --batches 25,50 --points 512 2>&1 | grep -v "$WARP_NOISE" | tail -1
+    find "$stage/aot-mw" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete && rm -rf "$stage"/aot-mw/*/lto
+    for d in "$stage"/aot-mw/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
+    tar -C "$stage/aot-mw" -cf - . | xz -9 -T2 > .device/warp-mw-all.tar.xz
+    ls -la .device/warp-mw-all.tar.xz
     ;;
   receive)
     ls -la .device-p* 2>&1
@@ -74,8 +88,12 @@ case $what in
     rm -rf "$SITE" /tmp/unpack && mkdir -p "$SITE"
     unpack() { python3 -c "import tarfile, sys; tarfile.open(sys.argv[1]).extractall(sys.argv[2], filter='fully_trusted')" "$1" /tmp/unpack; }
     unpack /tmp/site.tar.xz
-    # The MetaWorld part (carried with .device-p2) is optional: the Adroit experts run without it.
-    if [ -f .device-p2/extra.tar.xz ]; then unpack .device-p2/extra.tar.xz; else echo "no .device-p2: Adroit only"; fi
+    # The MetaWorld parts (carried with .device-p2 and .device-p3) are optional: the Adroit experts run without them.
+    if [ -f .device-p2/extrapart00 ] && [ -f .device-p3/extrapart01 ]; then
+      cat .device-p2/extrapart00 .device-p3/extrapart01 > /tmp/extra.tar.xz && unpack /tmp/extra.tar.xz
+    else
+      echo "no .device-p2 and .device-p3: Adroit only"
+    fi
     cp -r /tmp/unpack/site/. "$SITE/"
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
     # Caches an earlier machine returned (`CACHES=1 ... experts-wait`): Warp's kernels (sm_90, for H100 and H200)
@@ -83,6 +101,8 @@ case $what in
     while read -r cache dir; do
       if [ -f ".device/$cache.tar.xz" ]; then mkdir -p "$dir" && tar -C "$dir" -xJf ".device/$cache.tar.xz"; fi
     done <<< $'warp-cache .device-experts\njax-cache .device-home'
+    # Warp's kernels of MetaWorld tasks (pack's AOT_TASKS), where the protocol's processes look for them.
+    for c in .device/warp-mw-*.tar.xz; do [ -f "$c" ] && mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
     if [ -f .device/adroit-assets.tar.xz ]; then tar -C "$SITE" -xJf .device/adroit-assets.tar.xz; fi
     # Expert runs an earlier machine returned (experts-wait's TASK.tar, put in .device/experts/): experts-start
     # then resumes them, so training time adds up over device sessions.
@@ -95,7 +115,7 @@ case $what in
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
-      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2):', warp.is_cpu_available())"
+      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2/p3):', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
     ;;
   bench)
@@ -151,6 +171,50 @@ PY
     # return refuses deep folders.
     (cd .device-runs && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
       -o -name '*.png' -o -name '*.svg' -o -name '*.toml' \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+    ;;
+  protocol-start)
+    # One task's whole protocol in the background (setsid), so it runs on between calls while the machine is
+    # held: DP3 (`afro run` with methods = ["dp3"], which makes the demos first) and, side by side on the same
+    # GPU once the demos exist, AFRO's pretraining and its policy; then `afro run` over both, which finds every
+    # stage done and writes the report. Each process gets under half the card's memory. JAX logs each compile
+    # (the profile splits compile from run). Follow with `protocol-wait SECONDS` calls.
+    task=${2:-next}
+    if [ "$task" = next ]; then
+      # The campaign: the first task of the paper's order (configs/paper.toml) with no results committed yet.
+      task=$(scripts/campaign-next.sh docs/results configs/paper.toml)
+      [ -n "$task" ] || { echo "every task of configs/paper.toml has results in docs/results/"; exit 0; }
+    fi
+    echo "protocol: $task"
+    runs=${RUNS:-$PWD/.device-runs}
+    mkdir -p "$runs"
+    nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
+    printf '%s\n' "${@:3}" > "$runs/extra-args.txt"
+    WARP_CACHE_PATH=$PWD/.device-warp XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 \
+      setsid nohup scripts/device-protocol.sh "$task" "$runs" "${@:3}" > "$runs/protocol.log" 2>&1 < /dev/null &
+    sleep "${WAIT:-20}"
+    tail -n 5 "$runs/protocol.log"
+    ;;
+  protocol-wait)
+    # Waits up to $2 seconds (or until the protocol is done), then returns its logs and result files.
+    runs=${RUNS:-$PWD/.device-runs}
+    end=$(( $(date +%s) + ${2:-500} ))
+    while [ "$(date +%s)" -lt "$end" ] && pgrep -f device-protocol.sh > /dev/null; do sleep 5; done
+    pgrep -fa "afro " | cut -c1-160 || echo "no afro process left"
+    command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
+    for log in "$runs"/*.log; do
+      echo "== $(basename "$log")"
+      # Compiles of a second or more, and the stage lines (Warp's module loads left out).
+      grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
+    done
+    (cd "$runs" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
+      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \) -print0 \
+      | tar --null -czf "$OUT/runs.tgz" -T -)
+    if [ -n "${CACHES:-}" ]; then
+      # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.
+      tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null
+      tar -C "$PWD" -cJf "$OUT/warp-protocol.tar.xz" .device-warp 2>/dev/null
+    fi
+    ls -la "$OUT"
     ;;
   expert)
     # PPO expert of an Adroit task for at most BUDGET seconds (the parameters are saved after every PPO
@@ -227,7 +291,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|receive|setup|bench|parallel|realworld|protocol TASK|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|receive|setup|bench|parallel|realworld|protocol TASK|protocol-start TASK|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

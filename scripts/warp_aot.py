@@ -8,6 +8,10 @@ variants for `--arch` into the kernel cache (WARP_CACHE_PATH). A module the GPU 
 block size, a kernel only CUDA takes) is simply compiled there as before.
 
     WARP_CACHE_PATH=DIR python scripts/warp_aot.py adroit-door --batches 128,4096 [--arch 90]
+    WARP_CACHE_PATH=DIR python scripts/warp_aot.py dial-turn --batches 25,50 --points 512
+
+With `--points` the environments also render point clouds (the demos' and the evaluation's renderer kernels),
+through the expert rollout the demos use.
 
 `--arch 90` is sm_90 (H100 and H200). CUBIN, not PTX: the device's driver (CUDA 13.0) is older than Warp's
 toolkit (13.4), and Warp then loads CUBIN.
@@ -71,21 +75,28 @@ def compile_for_cuda(blocks: dict[str, set[int]], arch: int, modules=None) -> li
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("task")
+    ap.add_argument("tasks", nargs="+", help="tasks whose kernels to compile (one cache for all)")
     ap.add_argument("--batches", default="128,4096", help="the batch sizes the GPU run builds (eval, training)")
     ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--points", type=int, default=0, help="render point clouds of this size too (0: physics only)")
     a = ap.parse_args()
     start = time.time()
     with recording_launch_blocks() as blocks:
-        for b in (int(x) for x in a.batches.split(",")):
-            env = suite.build(a.task, b, points=0, impl="warp").env
-            state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
-            state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
-            jax.block_until_ready(state.obs)
-    print(f"{a.task}: environments ran on the CPU in {time.time() - start:.0f} s", flush=True)
+        for task in a.tasks:
+            for b in (int(x) for x in a.batches.split(",")):
+                if a.points > 0:
+                    from afro_loops.rollout import ExpertCollector  # pylint: disable=import-outside-toplevel
+
+                    ExpertCollector(task, batch=b, points=a.points, steps=2).collect(0, 0)
+                    continue
+                env = suite.build(task, b, points=0, impl="warp").env
+                state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
+                state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
+                jax.block_until_ready(state.obs)
+            print(f"{task}: environments ran on the CPU ({time.time() - start:.0f} s so far)", flush=True)
     start = time.time()
     paths = compile_for_cuda(blocks, a.arch)
-    print(f"{a.task}: {len(paths)} module variants compiled for sm_{a.arch} in {time.time() - start:.0f} s "
+    print(f"{' '.join(a.tasks)}: {len(paths)} module variants compiled for sm_{a.arch} in {time.time() - start:.0f} s "
           f"into {wp.config.kernel_cache_dir}")
 
 

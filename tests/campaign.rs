@@ -1,0 +1,166 @@
+//! The GPU campaign's scripts on the CPU against a tiny config: the campaign picks the paper's next task without
+//! results, `scripts/device-protocol.sh` runs DP3 beside AFRO (pretraining then policy) and the report, and
+//! `device-gpu.sh protocol-wait` + `scripts/gpu-results.sh` file what came back under a results folder with its
+//! report. The device's `python3 -m afro` is the binary under test here.
+
+mod common;
+
+use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo};
+use common::text;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+const AFRO: &str = env!("CARGO_BIN_EXE_afro");
+
+fn script(name: &str) -> Command {
+    let mut c = Command::new("bash");
+    c.arg(Path::new(ROOT).join("scripts").join(name)).current_dir(ROOT);
+    c
+}
+
+/// A folder holding `python3`: `python3 -m afro ...` runs the binary under test (the wheel's entry point on the
+/// device), anything else the project's venv Python.
+fn device_python(dir: &Path) -> PathBuf {
+    let o = common::afro().arg("env-path").output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let venv = String::from_utf8(o.stdout).unwrap().trim().to_string();
+    let bin = dir.join("shim");
+    std::fs::create_dir_all(&bin).unwrap();
+    let shim = format!(
+        "#!/bin/sh\nif [ \"$1\" = -m ] && [ \"$2\" = afro ]; then shift 2; exec {AFRO} \"$@\"; fi\nexec {venv}/bin/python \"$@\"\n"
+    );
+    let path = bin.join("python3");
+    std::fs::write(&path, shim).unwrap();
+    Command::new("chmod").arg("+x").arg(&path).status().unwrap();
+    bin
+}
+
+fn with_path(c: &mut Command, bin: &Path) {
+    c.env("PATH", format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default()));
+}
+
+fn next_task(bin: &Path, results: &Path, config: &Path) -> String {
+    let mut c = script("campaign-next.sh");
+    c.arg(results).arg(config);
+    with_path(&mut c, bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    String::from_utf8(o.stdout).unwrap().trim().to_string()
+}
+
+/// 3 synthetic episodes of 20 frames with dial-turn's sizes (agent_pos 9, action 4), 32 points a cloud.
+fn write_demos(path: &Path) {
+    let mut w = DatasetWriter::create(path, DatasetInfo::new("dial-turn", 0, "test", 0.0125)).unwrap();
+    for e in 0..3 {
+        w.begin_episode(EpisodeInfo { seed: e, tries: 1, ..Default::default() }).unwrap();
+        for t in 0..20 {
+            let (ef, tf) = (e as f32, t as f32);
+            let points: Vec<[f32; 3]> = (0..32)
+                .map(|j| {
+                    let j = j as f32;
+                    [0.02 * tf + 0.1 * (j * 0.7).sin(), 0.01 * ef + 0.1 * (j * 1.3).cos(), 0.05 * (j * 0.4).sin()]
+                })
+                .collect();
+            let agent_pos: Vec<f32> = (0..9).map(|k| 0.02 * tf + 0.1 * k as f32 + 0.01 * ef).collect();
+            let action: Vec<f32> = (0..4).map(|k| 0.1 * (tf * 0.3 + k as f32).sin()).collect();
+            common::write_step(&mut w, &points, &agent_pos, &action);
+        }
+        w.end_episode().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn the_campaign_picks_the_first_task_of_the_config_without_results() {
+    let dir = common::scratch("campaign", "next");
+    let bin = device_python(&dir);
+    let config = dir.join("tasks.toml");
+    std::fs::write(&config, "tasks = [\"dial-turn\", \"handle-press\", \"push\"]\n").unwrap();
+    let results = dir.join("results");
+    std::fs::create_dir_all(results.join("dial-turn")).unwrap();
+    std::fs::write(results.join("README.md"), "a file is not a task's results").unwrap();
+    assert_eq!(next_task(&bin, &results, &config), "handle-press");
+    std::fs::create_dir_all(results.join("handle-press")).unwrap();
+    assert_eq!(next_task(&bin, &results, &config), "push");
+    std::fs::create_dir_all(results.join("push")).unwrap();
+    assert_eq!(next_task(&bin, &results, &config), "", "every task has results");
+    // The paper's order starts with dial-turn, whatever the results folder holds of other tasks.
+    let paper = Path::new(ROOT).join("configs/paper.toml");
+    assert_eq!(next_task(&bin, &dir.join("none"), &paper), "dial-turn");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report() {
+    let dir = common::scratch("campaign", "protocol");
+    let bin = device_python(&dir);
+    let demos = dir.join("dial-turn.mcap");
+    write_demos(&demos);
+    // Small networks, 1 pretraining and 2 policy epochs, evaluated twice on 2 MJX episodes of 8 steps.
+    let config = dir.join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "tasks = [\"dial-turn\"]\nmethods = [\"afro\", \"dp3\"]\nseeds = [0]\n[datasets]\ndial-turn = \"{}\"\n\
+             [demos]\npoints = 32\npoint_frame = \"crop\"\n[pretrain]\nepochs = 1\nbatch = 4\nwindow = 5\nlog_every = 1\n\
+             [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n\
+             [policy]\nepochs = 2\nbatch = 8\neval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\n\
+             log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n",
+            demos.display()
+        ),
+    )
+    .unwrap();
+    let runs = dir.join("runs");
+    std::fs::create_dir_all(&runs).unwrap();
+    let log = std::fs::File::create(runs.join("protocol.log")).unwrap();
+    let mut c = script("device-protocol.sh");
+    c.arg("dial-turn").arg(&runs).env("CONFIG", &config).stdout(log.try_clone().unwrap()).stderr(log);
+    with_path(&mut c, &bin);
+    let status = c.status().unwrap();
+    let read = |p: &Path| std::fs::read_to_string(p).unwrap_or_else(|e| format!("{}: {e}", p.display()));
+    let logs = || ["protocol.log", "dp3.log", "afro.log", "report.log"].map(|l| read(&runs.join(l))).join("\n");
+    assert!(status.success(), "{}", logs());
+    let protocol = read(&runs.join("protocol.log"));
+    // AFRO starts once the demos are loaded, beside DP3; both end, then the report over both.
+    for (a, b) in [("dp3: demos", "afro: pretraining"), ("afro: pretraining", "afro: policy"), ("afro done", "report")]
+    {
+        let (i, j) = (protocol.find(a), protocol.find(b));
+        assert!(i.is_some() && j.is_some() && i < j, "`{a}` before `{b}`:\n{}", logs());
+    }
+    for line in ["afro done (exit 0)", "dp3 done (exit 0)", "report (exit 0)"] {
+        assert!(protocol.contains(line), "{line}:\n{}", logs());
+    }
+    // What the device returns, then filed as the campaign does.
+    let out = dir.join("out");
+    let mut c = script("device-gpu.sh");
+    c.args(["protocol-wait", "0"]).env("RUNS", &runs).env("OUT", &out);
+    with_path(&mut c, &bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let results = dir.join("results");
+    let mut c = script("gpu-results.sh");
+    c.arg(out.join("runs.tgz")).arg("CPU test").env("DOCS", &results).env("AFRO", AFRO);
+    with_path(&mut c, &bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let task = results.join("dial-turn");
+    for method in ["afro", "dp3"] {
+        let summary: serde_json::Value =
+            serde_json::from_str(&read(&task.join(method).join("seed0/summary.json"))).unwrap();
+        assert_eq!(summary["method"], method);
+        let evals =
+            afro_training::policy::read_evaluations(&task.join(method).join("seed0/policy/eval.jsonl")).unwrap();
+        assert_eq!(evals.iter().map(|e| (e.epoch, e.episodes)).collect::<Vec<_>>(), vec![(1, 2), (2, 2)], "{method}");
+    }
+    assert!(task.join("pretrain-afro/seed0/metrics.jsonl").is_file());
+    assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
+    assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
+    assert!(!task.join("afro/seed0/policy/last.safetensors").exists(), "no checkpoints are filed");
+    let report = read(&results.join("report.md"));
+    assert!(report.contains("dial-turn") && report.contains("afro") && report.contains("dp3"), "{report}");
+    assert!(report.contains("The paper's numbers"), "{report}");
+    // The next campaign run moves on to the paper's second task.
+    assert_eq!(next_task(&bin, &results, &Path::new(ROOT).join("configs/paper.toml")), "handle-press");
+    let _ = std::fs::remove_dir_all(dir);
+}
