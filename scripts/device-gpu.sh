@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # On the device machine (no internet, no mujoco/mjx/warp/metaworld): install them from parts carried one call
 # at a time, then measure the MJX environments and the pipeline on the GPU.
-#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 58 MiB parts)
+#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 48 MiB parts)
 #   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
-#     carry .device-p0  -> device-gpu.sh receive     (part 0 stays on the machine as an ignored path)
-#     (MetaWorld jobs only: carry .device-p2 -> device-gpu.sh receive; Warp's CPU compiler and metaworld)
-#     carry .device-p1 + .device-p3 + .device -> device-gpu.sh setup   (joins the parts, unpacks, installs
-#     the afro wheel; .device-p3 is the MetaWorld archive's second part)
+#     carry .device-p0  -> device-gpu.sh receive     (each part stays on the machine as an ignored path)
+#     (MetaWorld jobs only: carry .device-p2, then .device-p3 -> device-gpu.sh receive; Warp's CPU compiler, metaworld)
+#     carry .device-p1  -> device-gpu.sh receive
+#     carry .device     -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
+#     (one part per call: a call carries at most 64 MiB with the working tree, ~10 MiB)
 #     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need .device-p2/p3)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
@@ -44,8 +45,7 @@ case $what in
       tar -cf - "${extra[@]/#/--exclude=}" site | xz -7 -T2 > core.tar.xz
       tar -cf - "${extra[@]}" | xz -7 -T2 > extra.tar.xz
     )
-    # 48 MiB parts: a call carries at most 64 MiB with the working tree (~9 MiB). The extra archive's small
-    # second part goes with part 1 and .device in the setup call.
+    # 48 MiB parts, one per call: a call carries at most 64 MiB with the working tree (~10 MiB).
     split -b 48M -d "$stage/core.tar.xz" "$stage/xzpart"
     split -b 48M -d "$stage/extra.tar.xz" "$stage/extrapart"
     [ ! -e "$stage/xzpart02" ] && [ ! -e "$stage/extrapart02" ] || { echo "an archive needs more than two parts" >&2; exit 1; }
