@@ -207,8 +207,8 @@ PY
       grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
     done
     (cd "$runs" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
-      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \) -print0 \
-      | tar --null -czf "$OUT/runs.tgz" -T -)
+      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
+      -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
     if [ -n "${CACHES:-}" ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.
       tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null

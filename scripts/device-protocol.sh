@@ -13,8 +13,15 @@ dp3=$!
 while ! grep -q "^run 1/" "$runs/dp3.log" 2> /dev/null && kill -0 "$dp3" 2> /dev/null; do sleep 2; done
 grep -q "^run 1/" "$runs/dp3.log" || { stamp "no demos: see dp3.log"; exit 1; }
 stamp "afro: pretraining"
-python3 -m afro pretrain "${cfg[@]}" --method afro > "$runs/afro.log" 2>&1 && stamp "afro: policy" &&
-  python3 -m afro train-policy "${cfg[@]}" --method afro >> "$runs/afro.log" 2>&1
+# The pretrained encoder alone (PyTorch names, a few hundred KB) comes back with the results; the checkpoints
+# (tens of MB with the forward model and optimiser) stay on the machine.
+export_encoder() {
+  for ck in "$runs/$task"/pretrain-afro/seed*/last.safetensors; do
+    python3 -m afro export encoder "$ck" --out "$(dirname "$ck")/encoder.safetensors" || return 1
+  done
+}
+python3 -m afro pretrain "${cfg[@]}" --method afro > "$runs/afro.log" 2>&1 && export_encoder >> "$runs/afro.log" 2>&1 &&
+  stamp "afro: policy" && python3 -m afro train-policy "${cfg[@]}" --method afro >> "$runs/afro.log" 2>&1
 stamp "afro done (exit $?)"
 wait "$dp3"
 stamp "dp3 done (exit $?)"

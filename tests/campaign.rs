@@ -154,6 +154,12 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
         assert_eq!(evals.iter().map(|e| (e.epoch, e.episodes)).collect::<Vec<_>>(), vec![(1, 2), (2, 2)], "{method}");
     }
     assert!(task.join("pretrain-afro/seed0/metrics.jsonl").is_file());
+    // The pretrained encoder comes back alone, in PyTorch names (AFRO's `VisEncoder`), its tensors the checkpoint's.
+    let encoder = std::fs::read(task.join("pretrain-afro/seed0/encoder.safetensors")).unwrap();
+    let header_len = u64::from_le_bytes(encoder[..8].try_into().unwrap()) as usize;
+    let header = String::from_utf8_lossy(&encoder[8..8 + header_len]);
+    assert!(header.contains("\"extractor."), "{header}");
+    assert!(!task.join("pretrain-afro/seed0/last.safetensors").exists());
     assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
     assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
     assert!(!task.join("afro/seed0/policy/last.safetensors").exists(), "no checkpoints are filed");
