@@ -19,6 +19,22 @@ SITE=$PWD/.device-site
 what=${1:-}
 export PYTHONPATH=$SITE AFRO_HOME=$PWD/.device-home JAX_COMPILATION_CACHE_DIR=$PWD/.device-home/jax-cache
 mkdir -p "$OUT"
+
+# A Warp kernel cache compiled here, cut to what a GPU loads: CUBIN and metadata (sources, objects, link inputs
+# and CPU builds stay here).
+trim_kernel_cache() {
+  find "$1" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete
+  rm -rf "$1"/*/lto
+  for d in "$1"/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
+}
+
+# Everything of a runs folder but the checkpoints (the reference U-Net's are gigabytes), as one archive
+# $OUT/runs.tgz (the device's file return refuses deep folders); the pretrained encoder alone comes along.
+archive_results() {
+  (cd "$1" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
+    -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
+    -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+}
 # Warp's per-module load lines and MuJoCo-Warp's solver-iteration warnings, left out of the logs shown.
 WARP_NOISE='^Module \|solver iterations\|To disable'
 case $what in
@@ -65,8 +81,7 @@ case $what in
       WARP_CACHE_PATH="$stage/aot/warp-$task" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "$task" 2>&1 \
         | grep -v "$WARP_NOISE" | tail -2
     done
-    find "$stage/aot" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete && rm -rf "$stage"/aot/*/*/lto
-    for d in "$stage"/aot/*/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done  # CPU builds
+    for cache in "$stage"/aot/*/; do trim_kernel_cache "$cache"; done
     tar -C "$stage/aot" -cf - warp-adroit-door warp-adroit-pen | xz -9 -T2 > .device/warp-cache.tar.xz
     ls -la .device/warp-cache.tar.xz
     # The same for the MetaWorld tasks (physics and point-cloud renderer at the demos' and evaluation's batch
@@ -74,8 +89,7 @@ case $what in
     mapfile -t mw < <(sed -n '/^tasks = \[/,/^\]/p' configs/paper.toml | grep -o '"[a-z-]*"' | tr -d '"')
     WARP_CACHE_PATH="$stage/aot-mw" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "${mw[@]}" \
       --batches 25,50 --points 512 2>&1 | grep -v "$WARP_NOISE" | tail -1
-    find "$stage/aot-mw" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete && rm -rf "$stage"/aot-mw/*/lto
-    for d in "$stage"/aot-mw/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
+    trim_kernel_cache "$stage/aot-mw"
     tar -C "$stage/aot-mw" -cf - . | xz -9 -T2 > .device/warp-mw-all.tar.xz
     ls -la .device/warp-mw-all.tar.xz
     ;;
@@ -101,7 +115,7 @@ case $what in
     while read -r cache dir; do
       if [ -f ".device/$cache.tar.xz" ]; then mkdir -p "$dir" && tar -C "$dir" -xJf ".device/$cache.tar.xz"; fi
     done <<< $'warp-cache .device-experts\njax-cache .device-home'
-    # Warp's kernels of MetaWorld tasks (pack's AOT_TASKS), where the protocol's processes look for them.
+    # Warp's kernels of the MetaWorld tasks (pack's warp-mw-all), where the protocol's processes look for them.
     for c in .device/warp-mw-*.tar.xz; do [ -f "$c" ] && mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
     if [ -f .device/adroit-assets.tar.xz ]; then tar -C "$SITE" -xJf .device/adroit-assets.tar.xz; fi
     # Expert runs an earlier machine returned (experts-wait's TASK.tar, put in .device/experts/): experts-start
@@ -167,10 +181,7 @@ PY
       nvidia-smi --query-gpu=name,memory.total --format=csv
       python3 -m afro run configs/paper.toml --quiet -s "tasks=[\"$task\"]" -s out=\"$PWD/.device-runs\" "${@:3}"
     } 2>&1 | tee -a "$OUT/protocol-$task.txt"
-    # Everything but the checkpoints (the reference U-Net's are gigabytes), as one archive: the device's file
-    # return refuses deep folders.
-    (cd .device-runs && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
-      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+    archive_results .device-runs
     ;;
   protocol-start)
     # One task's whole protocol in the background (setsid), so it runs on between calls while the machine is
@@ -206,9 +217,7 @@ PY
       # Compiles of a second or more, and the stage lines (Warp's module loads left out).
       grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
     done
-    (cd "$runs" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
-      -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
-      -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+    archive_results "$runs"
     if [ -n "${CACHES:-}" ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.
       tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null

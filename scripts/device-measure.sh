@@ -12,12 +12,16 @@ what=${1:-start}
 shift || true
 export PYTHONPATH=/tmp/afro-py AFRO_HOME=/tmp/afro-home
 runs=${RUNS:-$PWD/.device-runs/measure}
+# The carried wheel, an `afro` command for scripts/measure-pretrain.sh, and the GPU's name beside the results.
+install_afro() {
+  mkdir -p /tmp/afro-py /tmp/afro-bin "$runs"
+  python3 -m pip install -q --no-deps --no-index --target /tmp/afro-py .device/afro-*.whl || exit 1
+  printf '#!/bin/sh\nexec python3 -m afro "$@"\n' > /tmp/afro-bin/afro && chmod +x /tmp/afro-bin/afro
+  nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
+}
 case $what in
   start)
-    mkdir -p /tmp/afro-py /tmp/afro-bin "$runs"
-    python3 -m pip install -q --no-deps --no-index --target /tmp/afro-py .device/afro-*.whl || exit 1
-    printf '#!/bin/sh\nexec python3 -m afro "$@"\n' > /tmp/afro-bin/afro && chmod +x /tmp/afro-bin/afro
-    nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
+    install_afro
     # The variants one after another in their own session, so they go on between calls.
     AFRO=/tmp/afro-bin/afro PROBE_ARGS="--interval 4" setsid nohup scripts/measure-pretrain.sh \
       .device/measure/measure.toml "$runs" "$@" > "$runs/variants.log" 2>&1 < /dev/null &
@@ -29,10 +33,7 @@ case $what in
     # MEM of the card's memory; waits up to WAIT seconds (default 400) in this call:
     #   scripts/device-measure.sh groups .device/measure/measure.toml .device/measure/groups.txt
     cfg=$1 groups=$2
-    mkdir -p /tmp/afro-py /tmp/afro-bin "$runs"
-    python3 -m pip install -q --no-deps --no-index --target /tmp/afro-py .device/afro-*.whl || exit 1
-    printf '#!/bin/sh\nexec python3 -m afro "$@"\n' > /tmp/afro-bin/afro && chmod +x /tmp/afro-bin/afro
-    nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
+    install_afro
     i=0
     while IFS= read -r line; do
       [ -n "$line" ] || continue

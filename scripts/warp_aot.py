@@ -31,6 +31,7 @@ import warp as wp
 from warp._src import context as wpc
 
 from afro_envs import suite
+from afro_loops.rollout import ExpertCollector
 
 CUDA_DEFAULT_BLOCK = 256  # Warp's CUDA launch block size when a launch names none
 
@@ -85,8 +86,6 @@ def main() -> None:
         for task in a.tasks:
             for b in (int(x) for x in a.batches.split(",")):
                 if a.points > 0:
-                    from afro_loops.rollout import ExpertCollector  # pylint: disable=import-outside-toplevel
-
                     ExpertCollector(task, batch=b, points=a.points, steps=2).collect(0, 0)
                     continue
                 env = suite.build(task, b, points=0, impl="warp").env

@@ -5,7 +5,6 @@
 
 mod common;
 
-use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo};
 use common::text;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -49,28 +48,6 @@ fn next_task(bin: &Path, results: &Path, config: &Path) -> String {
     String::from_utf8(o.stdout).unwrap().trim().to_string()
 }
 
-/// 3 synthetic episodes of 20 frames with dial-turn's sizes (agent_pos 9, action 4), 32 points a cloud.
-fn write_demos(path: &Path) {
-    let mut w = DatasetWriter::create(path, DatasetInfo::new("dial-turn", 0, "test", 0.0125)).unwrap();
-    for e in 0..3 {
-        w.begin_episode(EpisodeInfo { seed: e, tries: 1, ..Default::default() }).unwrap();
-        for t in 0..20 {
-            let (ef, tf) = (e as f32, t as f32);
-            let points: Vec<[f32; 3]> = (0..32)
-                .map(|j| {
-                    let j = j as f32;
-                    [0.02 * tf + 0.1 * (j * 0.7).sin(), 0.01 * ef + 0.1 * (j * 1.3).cos(), 0.05 * (j * 0.4).sin()]
-                })
-                .collect();
-            let agent_pos: Vec<f32> = (0..9).map(|k| 0.02 * tf + 0.1 * k as f32 + 0.01 * ef).collect();
-            let action: Vec<f32> = (0..4).map(|k| 0.1 * (tf * 0.3 + k as f32).sin()).collect();
-            common::write_step(&mut w, &points, &agent_pos, &action);
-        }
-        w.end_episode().unwrap();
-    }
-    w.finish().unwrap();
-}
-
 #[test]
 fn the_campaign_picks_the_first_task_of_the_config_without_results() {
     let dir = common::scratch("campaign", "next");
@@ -95,8 +72,9 @@ fn the_campaign_picks_the_first_task_of_the_config_without_results() {
 fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report() {
     let dir = common::scratch("campaign", "protocol");
     let bin = device_python(&dir);
+    // 3 synthetic episodes of 20 frames with dial-turn's sizes (agent_pos 9, action 4), 32 points a cloud.
     let demos = dir.join("dial-turn.mcap");
-    write_demos(&demos);
+    common::write_sliding_boxes(&demos, "dial-turn", (9, 4), 3, 20, 32);
     // Small networks, 1 pretraining and 2 policy epochs, evaluated twice on 2 MJX episodes of 8 steps.
     let config = dir.join("tiny.toml");
     std::fs::write(

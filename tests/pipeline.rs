@@ -4,7 +4,6 @@
 
 mod common;
 
-use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo};
 use afro_training::checkpoint::Checkpoint;
 use common::{afro, text};
 use std::path::{Path, PathBuf};
@@ -24,25 +23,7 @@ fn write_demos(path: &Path, episodes: usize, frames: usize) {
 
 /// The same motion for any task's agent_pos and action sizes.
 fn write_task_demos(path: &Path, task: &str, pos_dim: usize, action_dim: usize, episodes: usize, frames: usize) {
-    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-    let mut w = DatasetWriter::create(path, DatasetInfo::new(task, 0, "test", 0.0125)).unwrap();
-    for e in 0..episodes {
-        w.begin_episode(EpisodeInfo { seed: e as u64, tries: 1, ..Default::default() }).unwrap();
-        for t in 0..frames {
-            let (ef, tf) = (e as f32, t as f32);
-            let points: Vec<[f32; 3]> = (0..POINTS)
-                .map(|j| {
-                    let j = j as f32;
-                    [0.02 * tf + 0.1 * (j * 0.7).sin(), 0.01 * ef + 0.1 * (j * 1.3).cos(), 0.05 * (j * 0.4).sin()]
-                })
-                .collect();
-            let agent_pos: Vec<f32> = (0..pos_dim).map(|k| 0.02 * tf + 0.1 * k as f32 + 0.01 * ef).collect();
-            let action: Vec<f32> = (0..action_dim).map(|k| 0.1 * (tf * 0.3 + k as f32).sin()).collect();
-            common::write_step(&mut w, &points, &agent_pos, &action);
-        }
-        w.end_episode().unwrap();
-    }
-    w.finish().unwrap();
+    common::write_sliding_boxes(path, task, (pos_dim, action_dim), episodes, frames, POINTS)
 }
 
 /// A config with small networks; `extra` is appended (TOML).
