@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # On the device machine (no internet, no mujoco/mjx/warp/metaworld): install them from parts carried one call
 # at a time, then measure the MJX environments and the pipeline on the GPU.
-#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 48 MiB parts)
+#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 40 MiB parts)
 #   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
-#     carry .device-p0  -> device-gpu.sh receive     (each part stays on the machine as an ignored path)
-#     (MetaWorld jobs only: carry .device-p2, then .device-p3 -> device-gpu.sh receive; Warp's CPU compiler, metaworld)
-#     carry .device-p1  -> device-gpu.sh receive
-#     carry .device     -> device-gpu.sh setup   (joins the parts, unpacks, installs the afro wheel)
-#     (one part per call: a call carries at most 64 MiB with the working tree, ~10 MiB)
-#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need .device-p2/p3)
+#     carry .device-p0, .device-p1, .device-p3 -> device-gpu.sh receive   (each stays on the machine, ignored)
+#     (MetaWorld jobs: also .device-p2 -> device-gpu.sh receive; Warp's CPU compiler, metaworld)
+#     carry .device     -> device-gpu.sh setup   (joins the parts, checks them against .device/parts.sha256,
+#                                                 unpacks, installs the afro wheel)
+#     (one folder per call: a call carries at most 64 MiB with the working tree, ~18 MiB)
+#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need .device-p2)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)
@@ -34,6 +34,18 @@ archive_results() {
   (cd "$1" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+}
+# Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
+# checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
+join_parts() {
+  local name=$1 prefix=$2 out=$3 want
+  find .device-p* -name "$prefix*" -printf '%f %p\n' 2>/dev/null | sort | cut -d' ' -f2 | xargs -r cat > "$out"
+  want=$(grep " $name.tar.xz\$" .device/parts.sha256 2>/dev/null | cut -d' ' -f1)
+  [ -n "$want" ] || { echo "no checksum of $name.tar.xz in .device/parts.sha256 (run pack)" >&2; return 1; }
+  [ "$(sha256sum < "$out" | cut -d' ' -f1)" = "$want" ] && return 0
+  echo "the $name archive's parts ($(find .device-p* -name "$prefix*" -printf '%f ' 2>/dev/null)) do not match" \
+    ".device/parts.sha256: carry every .device-p* folder of one pack" >&2
+  return 1
 }
 # Warp's per-module load lines and MuJoCo-Warp's solver-iteration warnings, left out of the logs shown.
 WARP_NOISE='^Module \|solver iterations\|To disable'
@@ -61,13 +73,15 @@ case $what in
       tar -cf - "${extra[@]/#/--exclude=}" site | xz -7 -T2 > core.tar.xz
       tar -cf - "${extra[@]}" | xz -7 -T2 > extra.tar.xz
     )
-    # 48 MiB parts, one per call: a call carries at most 64 MiB with the working tree (~10 MiB).
-    split -b 48M -d "$stage/core.tar.xz" "$stage/xzpart"
-    split -b 48M -d "$stage/extra.tar.xz" "$stage/extrapart"
-    [ ! -e "$stage/xzpart02" ] && [ ! -e "$stage/extrapart02" ] || { echo "an archive needs more than two parts" >&2; exit 1; }
+    # 40 MiB parts: a call carries at most 64 MiB with the working tree (~18 MiB). The core's two full parts
+    # go alone, the extra's full one alone, and the two remainders together (four calls in all).
+    split -b 40M -d "$stage/core.tar.xz" "$stage/xzpart"
+    split -b 40M -d "$stage/extra.tar.xz" "$stage/extrapart"
+    [ ! -e "$stage/xzpart03" ] && [ ! -e "$stage/extrapart02" ] || { echo "the archives outgrew four carries" >&2; exit 1; }
+    (cd "$stage" && sha256sum core.tar.xz extra.tar.xz) > .device/parts.sha256
     for i in 0 1 2 3; do rm -rf ".device-p$i" && mkdir -p ".device-p$i"; done
-    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/
-    mv "$stage/extrapart00" .device-p2/ && mv "$stage/extrapart01" .device-p3/
+    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/ && mv "$stage/extrapart00" .device-p2/
+    mv "$stage"/xzpart02 "$stage"/extrapart01 .device-p3/
     ls -la .device-p*
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
     py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"  # the project's venv (not the device's home)
@@ -96,17 +110,20 @@ case $what in
   receive)
     ls -la .device-p* 2>&1
     ;;
+  join)  # join NAME PREFIX OUT: what setup does with each archive's parts, on its own
+    join_parts "$2" "$3" "$4"
+    ;;
   setup)
     set -e
-    cat .device-p0/xzpart00 .device-p1/xzpart01 > /tmp/site.tar.xz
+    join_parts core xzpart /tmp/core.tar.xz || exit 1
     rm -rf "$SITE" /tmp/unpack && mkdir -p "$SITE"
     unpack() { python3 -c "import tarfile, sys; tarfile.open(sys.argv[1]).extractall(sys.argv[2], filter='fully_trusted')" "$1" /tmp/unpack; }
-    unpack /tmp/site.tar.xz
-    # The MetaWorld parts (carried with .device-p2 and .device-p3) are optional: the Adroit experts run without them.
-    if [ -f .device-p2/extrapart00 ] && [ -f .device-p3/extrapart01 ]; then
-      cat .device-p2/extrapart00 .device-p3/extrapart01 > /tmp/extra.tar.xz && unpack /tmp/extra.tar.xz
+    unpack /tmp/core.tar.xz
+    # The MetaWorld archive (Warp's CPU compiler, metaworld) is optional: the Adroit experts run without it.
+    if join_parts extra extrapart /tmp/extra.tar.xz 2> /tmp/extra-join.txt; then
+      unpack /tmp/extra.tar.xz
     else
-      echo "no .device-p2 and .device-p3: Adroit only"
+      echo "no complete MetaWorld archive: Adroit only ($(cat /tmp/extra-join.txt))"
     fi
     cp -r /tmp/unpack/site/. "$SITE/"
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
@@ -129,7 +146,7 @@ case $what in
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
-      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2/p3):', warp.is_cpu_available())"
+      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2):', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
     ;;
   bench)

@@ -148,3 +148,36 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert_eq!(next_task(&bin, &results, &Path::new(ROOT).join("configs/paper.toml")), "handle-press");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// The device's archives come in parts spread over several carried folders; setup joins them by the parts' names
+/// (not the folders') and checks the result against the checksum `pack` wrote, naming what is missing.
+#[test]
+fn setup_joins_an_archives_parts_by_name_and_names_a_missing_one() {
+    let dir = common::scratch("campaign", "parts");
+    let whole: Vec<u8> = (0..30_000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    std::fs::write(dir.join("core.tar.xz"), &whole).unwrap();
+    let sums = Command::new("sha256sum").arg("core.tar.xz").current_dir(&dir).output().unwrap();
+    std::fs::create_dir_all(dir.join(".device")).unwrap();
+    std::fs::write(dir.join(".device/parts.sha256"), &sums.stdout).unwrap();
+    // Parts 00, 01, 02 carried in folders whose order is not theirs.
+    for (part, folder) in [(0, "p3"), (1, "p0"), (2, "p1")] {
+        let d = dir.join(format!(".device-{folder}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join(format!("xzpart0{part}")), &whole[part * 10_000..(part + 1) * 10_000]).unwrap();
+    }
+    let join = || {
+        let mut c = script("device-gpu.sh");
+        c.args(["join", "core", "xzpart", "joined"]).current_dir(&dir).env("OUT", dir.join("out"));
+        c.output().unwrap()
+    };
+    let o = join();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), whole);
+
+    std::fs::remove_file(dir.join(".device-p0/xzpart01")).unwrap();
+    let o = join();
+    assert!(!o.status.success(), "a missing part must fail: {}", text(&o));
+    let msg = text(&o);
+    assert!(msg.contains("xzpart00") && msg.contains("xzpart02") && !msg.contains("xzpart01"), "{msg}");
+    assert!(msg.contains("parts.sha256"), "{msg}");
+}
