@@ -10,16 +10,26 @@ tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 tar -C "$tmp" -xzf "$tgz"
 mkdir -p "$docs"
-for sum in "$tmp"/*/*/seed*/summary.json; do
-  [ -f "$sum" ] || { echo "no finished run in $tgz" >&2; exit 1; }
-  task=$(basename "$(dirname "$(dirname "$(dirname "$sum")")")")
-  echo "$task"
-done | sort -u | while read -r task; do
-  rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task/logs"
+# The logs and run.toml at the archive's root are the last protocol's, whose task its run.toml names; a task of
+# an earlier protocol on the same machine comes along too: it is filed (without logs) only where docs has none,
+# so that an earlier import with its own logs is not overwritten.
+protocol_task=$(grep -m1 '^tasks = ' "$tmp/run.toml" 2>/dev/null | grep -o '"[a-z0-9-]*"' | head -1 | tr -d '"')
+found=$(for sum in "$tmp"/*/*/seed*/summary.json; do
+  if [ -f "$sum" ]; then basename "$(dirname "$(dirname "$(dirname "$sum")")")"; fi
+done | sort -u)
+[ -n "$found" ] || { echo "no finished run in $tgz" >&2; exit 1; }
+for task in $found; do
+  if [ "$task" != "$protocol_task" ] && [ -d "$docs/$task" ]; then
+    echo "$task: kept as filed before (this archive's logs are $protocol_task's)"; continue
+  fi
+  rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
   (cd "$tmp" && find "$task" \( -name summary.json -o -name probes.json -o -name eval.jsonl -o -name metrics.jsonl \
     -o -name config.toml -o -name encoder.safetensors \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)
-  cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs/" 2>/dev/null || true
-  [ -f "$tmp/run.toml" ] && cp "$tmp/run.toml" "$docs/$task/run.toml"
+  if [ "$task" = "$protocol_task" ]; then
+    mkdir -p "$docs/$task/logs"
+    cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs/" 2>/dev/null || true
+    cp "$tmp/run.toml" "$docs/$task/run.toml"
+  fi
   echo "$machine" > "$docs/$task/machine.txt"
   echo "$task: $(find "$docs/$task" -name summary.json | wc -l) runs"
 done

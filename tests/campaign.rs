@@ -146,6 +146,43 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert!(report.contains("The paper's numbers"), "{report}");
     // The next campaign run moves on to the paper's second task.
     assert_eq!(next_task(&bin, &results, &Path::new(ROOT).join("configs/paper.toml")), "handle-press");
+
+    // A second protocol on the same machine returns both tasks' runs but only its own logs: handle-press is filed
+    // with them, dial-turn keeps what it was filed with. (The runs are dial-turn's, renamed: only the filing is
+    // under test, so the report is skipped.)
+    let second = dir.join("second");
+    std::fs::create_dir_all(&second).unwrap();
+    assert!(Command::new("tar")
+        .arg("-C")
+        .arg(&second)
+        .arg("-xzf")
+        .arg(out.join("runs.tgz"))
+        .status()
+        .unwrap()
+        .success());
+    assert!(Command::new("cp")
+        .arg("-r")
+        .arg(second.join("dial-turn"))
+        .arg(second.join("handle-press"))
+        .status()
+        .unwrap()
+        .success());
+    let run_toml = read(&second.join("run.toml")).replace("\"dial-turn\"", "\"handle-press\"");
+    std::fs::write(second.join("run.toml"), run_toml).unwrap();
+    std::fs::write(second.join("protocol.log"), "the second protocol\n").unwrap();
+    let tgz = dir.join("second.tgz");
+    assert!(Command::new("tar").arg("-C").arg(&second).arg("-czf").arg(&tgz).arg(".").status().unwrap().success());
+    let mut c = script("gpu-results.sh");
+    c.arg(&tgz).arg("CPU test, second").env("DOCS", &results).env("AFRO", "true");
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("dial-turn: kept as filed before"), "{}", text(&o));
+    assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
+    assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
+    let hp = results.join("handle-press");
+    assert_eq!(read(&hp.join("logs/protocol.log")), "the second protocol\n");
+    assert!(read(&hp.join("run.toml")).contains("\"handle-press\""));
+    assert!(hp.join("afro/seed0/summary.json").is_file() && hp.join("dp3/seed0/policy/eval.jsonl").is_file());
     let _ = std::fs::remove_dir_all(dir);
 }
 

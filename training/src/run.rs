@@ -27,7 +27,8 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
         return Ok((path, 0.0));
     }
     if path.exists() {
-        return Ok((path, 0.0));
+        let seconds = recorded_demo_seconds(&path);
+        return Ok((path, seconds));
     }
     let t = afro_envs::registry::find_simulated(task)?;
     let d = &cfg.demos;
@@ -50,7 +51,22 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
     crate::stage::check_split(&parallel, "demos.batch (at most demos.episodes)", settings.batch)?;
     let s = crate::demos::collect_on(py, t, &settings, &path, &parallel)?;
     eprintln!("demos: {} ({} of {} candidates kept, {:.0} s)", path.display(), s.kept, s.candidates, s.seconds);
+    let record = json!({"kept": s.kept, "candidates": s.candidates, "seconds": s.seconds});
+    afro_data::write_atomic(&demo_record_path(&path), record.to_string().as_bytes())?;
     Ok((path, s.seconds))
+}
+
+/// Beside `demos/TASK.mcap`, how making it went (`TASK.json`): a later run that reuses the demos (a resume, the
+/// campaign's report run) reports the time they took instead of 0.
+fn demo_record_path(demos: &Path) -> PathBuf {
+    demos.with_extension("json")
+}
+
+/// The seconds recorded when the demos were made; 0 where no record is (demos from elsewhere).
+fn recorded_demo_seconds(demos: &Path) -> f64 {
+    let record = std::fs::read_to_string(demo_record_path(demos)).ok();
+    let value = record.and_then(|r| serde_json::from_str::<serde_json::Value>(&r).ok());
+    value.and_then(|v| v["seconds"].as_f64()).unwrap_or(0.0)
 }
 
 /// A task's demos as the stages use them.
@@ -58,7 +74,7 @@ pub struct TaskDemos {
     pub task: String,
     pub path: PathBuf,
     pub demos: Demos,
-    /// Seconds spent making them in this run (0 when they existed).
+    /// Seconds spent making them (recorded when this config's `out` made them; 0 for demos from elsewhere).
     pub seconds: f64,
 }
 
@@ -237,4 +253,25 @@ pub fn run_all(py: Python<'_>, cfg: &RunConfig, quiet: bool) -> anyhow::Result<V
         }
     }
     Ok(dirs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reused_demos_report_the_seconds_recorded_when_they_were_made() {
+        let dir = std::env::temp_dir().join(format!("afro-demo-record-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let demos = dir.join("dial-turn.mcap");
+        std::fs::write(&demos, b"demos").unwrap();
+        // Demos from elsewhere carry no record.
+        assert_eq!(recorded_demo_seconds(&demos), 0.0);
+        std::fs::write(dir.join("dial-turn.json"), r#"{"kept": 25, "candidates": 25, "seconds": 16.25}"#).unwrap();
+        assert_eq!(recorded_demo_seconds(&demos), 16.25);
+        // A record that is not one reads as none.
+        std::fs::write(dir.join("dial-turn.json"), "not json").unwrap();
+        assert_eq!(recorded_demo_seconds(&demos), 0.0);
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }
