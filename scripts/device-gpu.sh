@@ -203,9 +203,10 @@ PY
   protocol-start)
     # One task's whole protocol in the background (setsid), so it runs on between calls while the machine is
     # held: DP3 (`afro run` with methods = ["dp3"], which makes the demos first) and, side by side on the same
-    # GPU once the demos exist, AFRO's pretraining and its policy; then `afro run` over both, which finds every
-    # stage done and writes the report. Each process gets under half the card's memory. JAX logs each compile
-    # (the profile splits compile from run). Follow with `protocol-wait SECONDS` calls.
+    # GPU once the demos exist, each pretrained-encoder method's pretraining, then its policy (PRETRAINED, default
+    # "afro"); then `afro run` over all, which finds every stage done and writes the report. The processes share
+    # the card's memory evenly. JAX logs each compile (the profile splits compile from run). Follow with
+    # `protocol-wait SECONDS` calls.
     task=${2:-next}
     if [ "$task" = next ]; then
       # The campaign: the first task of the paper's order (configs/paper.toml) with no results committed yet.
@@ -216,8 +217,9 @@ PY
     runs=${RUNS:-$PWD/.device-runs}
     mkdir -p "$runs"
     nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
-    printf '%s\n' "${@:3}" > "$runs/extra-args.txt"
-    WARP_CACHE_PATH=$PWD/.device-warp XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 \
+    { echo "PRETRAINED=${PRETRAINED:-afro}"; printf '%s\n' "${@:3}"; } > "$runs/extra-args.txt"
+    # PRETRAINED (default "afro") names the methods run beside DP3, e.g. "afro dynamo3d point-mae pointdif".
+    WARP_CACHE_PATH=$PWD/.device-warp PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 \
       setsid nohup scripts/device-protocol.sh "$task" "$runs" "${@:3}" > "$runs/protocol.log" 2>&1 < /dev/null &
     sleep "${WAIT:-20}"
     tail -n 5 "$runs/protocol.log"

@@ -1,29 +1,45 @@
 #!/usr/bin/env bash
-# One task's protocol (configs/paper.toml) on one GPU, DP3 beside AFRO (started by `device-gpu.sh
-# protocol-start`, which sets the environment): [CONFIG=configs/paper.toml] device-protocol.sh TASK RUNS_DIR [-s KEY=VALUE ...]
+# One task's protocol (configs/paper.toml) on one GPU, DP3 beside the pretrained-encoder methods (started by
+# `device-gpu.sh protocol-start`, which sets the environment):
+#   [CONFIG=configs/paper.toml] [PRETRAINED="afro"] device-protocol.sh TASK RUNS_DIR [-s KEY=VALUE ...]
+# PRETRAINED lists the methods with a pretraining (afro, dynamo3d, point-mae, pointdif, ...): each one's
+# pretraining then policy runs as its own process beside DP3's; the card's memory is shared out evenly.
 set -uo pipefail
 task=$1 runs=$2
 shift 2
+read -ra pretrained <<< "${PRETRAINED:-afro}"
 cfg=("${CONFIG:-configs/paper.toml}" --quiet -s "tasks=[\"$task\"]" -s "out=\"$runs\"" "$@")
 stamp() { echo "[$(date -u +%H:%M:%S)] $*"; }
-stamp "dp3: demos, then the policy"
+# Each process preallocates its share (JAX's default would take 75 % in the first one).
+processes=$(( ${#pretrained[@]} + 1 ))
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $processes, 2))")}
+stamp "dp3: demos, then the policy ($processes processes, each $XLA_PYTHON_CLIENT_MEM_FRACTION of the GPU's memory)"
 python3 -m afro run "${cfg[@]}" -s 'methods=["dp3"]' > "$runs/dp3.log" 2>&1 &
 dp3=$!
 # The demos are ready once the sweep starts its first run (made here, or a `[datasets]` file).
 while ! grep -q "^run 1/" "$runs/dp3.log" 2> /dev/null && kill -0 "$dp3" 2> /dev/null; do sleep 2; done
 grep -q "^run 1/" "$runs/dp3.log" || { stamp "no demos: see dp3.log"; exit 1; }
-stamp "afro: pretraining"
-# The pretrained encoder alone (PyTorch names, a few hundred KB) comes back with the results; the checkpoints
-# (tens of MB with the forward model and optimiser) stay on the machine.
-export_encoder() {
-  for ck in "$runs/$task"/pretrain-afro/seed*/last.safetensors; do
-    python3 -m afro export encoder "$ck" --out "$(dirname "$ck")/encoder.safetensors" || return 1
-  done
-}
-python3 -m afro pretrain "${cfg[@]}" --method afro > "$runs/afro.log" 2>&1 && export_encoder >> "$runs/afro.log" 2>&1 &&
-  stamp "afro: policy" && python3 -m afro train-policy "${cfg[@]}" --method afro >> "$runs/afro.log" 2>&1
-stamp "afro done (exit $?)"
+pids=()
+for m in "${pretrained[@]}"; do
+  (
+    stamp "$m: pretraining"
+    python3 -m afro pretrain "${cfg[@]}" --method "$m" > "$runs/$m.log" 2>&1 || { stamp "$m done (exit $?)"; exit 1; }
+    stamp "$m: policy"
+    python3 -m afro train-policy "${cfg[@]}" --method "$m" >> "$runs/$m.log" 2>&1
+    stamp "$m done (exit $?)"
+  ) &
+  pids+=($!)
+done
+for p in "${pids[@]}"; do wait "$p"; done
 wait "$dp3"
 stamp "dp3 done (exit $?)"
-python3 -m afro run "${cfg[@]}" > "$runs/report.log" 2>&1
+# The pretrained encoders alone (PyTorch names, a few hundred KB each) come back with the results; the
+# checkpoints (tens of MB with the forward model and optimiser) stay on the machine.
+for ck in "$runs/$task"/pretrain-*/seed*/last.safetensors; do
+  [ -f "$ck" ] || continue
+  python3 -m afro export encoder "$ck" --out "$(dirname "$ck")/encoder.safetensors" >> "$runs/export.log" 2>&1 \
+    || stamp "the encoder export of $ck failed (export.log)"
+done
+methods=$(printf '"%s", ' dp3 "${pretrained[@]}")
+python3 -m afro run "${cfg[@]}" -s "methods=[${methods%, }]" > "$runs/report.log" 2>&1
 stamp "report (exit $?)"

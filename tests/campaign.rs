@@ -1,5 +1,6 @@
 //! The GPU campaign's scripts on the CPU against a tiny config: the campaign picks the paper's next task without
-//! results, `scripts/device-protocol.sh` runs DP3 beside AFRO (pretraining then policy) and the report, and
+//! results, `scripts/device-protocol.sh` runs DP3 beside AFRO and a baseline (each: pretraining then policy) and the
+//! report, and
 //! `device-gpu.sh protocol-wait` + `scripts/gpu-results.sh` file what came back under a results folder with its
 //! report. The device's `python3 -m afro` is the binary under test here.
 
@@ -84,7 +85,9 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
              [demos]\npoints = 32\npoint_frame = \"crop\"\n[pretrain]\nepochs = 1\nbatch = 4\nwindow = 5\nlog_every = 1\n\
              [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n\
              [policy]\nepochs = 2\nbatch = 8\neval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\n\
-             log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n",
+             log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n\
+             [pretrain.dynamo3d]\nframes = 3\nd_act = 4\n[pretrain.dynamo3d.inverse]\nhidden = 16\ndepth = 1\nheads = 2\n\
+             [pretrain.dynamo3d.forward]\nhidden = 16\ndepth = 1\nheads = 2\n",
             demos.display()
         ),
     )
@@ -93,11 +96,17 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     std::fs::create_dir_all(&runs).unwrap();
     let log = std::fs::File::create(runs.join("protocol.log")).unwrap();
     let mut c = script("device-protocol.sh");
-    c.arg("dial-turn").arg(&runs).env("CONFIG", &config).stdout(log.try_clone().unwrap()).stderr(log);
+    // A baseline beside AFRO and DP3, as `PRETRAINED="afro dynamo3d" device-gpu.sh protocol-start` runs it.
+    c.arg("dial-turn").arg(&runs).env("CONFIG", &config).env("PRETRAINED", "afro dynamo3d");
+    c.stdout(log.try_clone().unwrap()).stderr(log);
     with_path(&mut c, &bin);
     let status = c.status().unwrap();
     let read = |p: &Path| std::fs::read_to_string(p).unwrap_or_else(|e| format!("{}: {e}", p.display()));
-    let logs = || ["protocol.log", "dp3.log", "afro.log", "report.log"].map(|l| read(&runs.join(l))).join("\n");
+    let logs = || {
+        ["protocol.log", "dp3.log", "afro.log", "dynamo3d.log", "export.log", "report.log"]
+            .map(|l| read(&runs.join(l)))
+            .join("\n")
+    };
     assert!(status.success(), "{}", logs());
     let protocol = read(&runs.join("protocol.log"));
     // AFRO starts once the demos are loaded, beside DP3; both end, then the report over both.
@@ -106,7 +115,10 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
         let (i, j) = (protocol.find(a), protocol.find(b));
         assert!(i.is_some() && j.is_some() && i < j, "`{a}` before `{b}`:\n{}", logs());
     }
-    for line in ["afro done (exit 0)", "dp3 done (exit 0)", "report (exit 0)"] {
+    // The pretrained methods beside DP3 share the card's memory evenly (three processes).
+    assert!(protocol.contains("3 processes, each 0.3 of the GPU's memory"), "{protocol}");
+    assert!(protocol.find("dynamo3d: pretraining") < protocol.find("dynamo3d: policy"), "{protocol}");
+    for line in ["afro done (exit 0)", "dynamo3d done (exit 0)", "dp3 done (exit 0)", "report (exit 0)"] {
         assert!(protocol.contains(line), "{line}:\n{}", logs());
     }
     // What the device returns, then filed as the campaign does.
@@ -123,7 +135,7 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let task = results.join("dial-turn");
-    for method in ["afro", "dp3"] {
+    for method in ["afro", "dp3", "dynamo3d"] {
         let summary: serde_json::Value =
             serde_json::from_str(&read(&task.join(method).join("seed0/summary.json"))).unwrap();
         assert_eq!(summary["method"], method);
@@ -138,11 +150,13 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     let header = String::from_utf8_lossy(&encoder[8..8 + header_len]);
     assert!(header.contains("\"extractor."), "{header}");
     assert!(!task.join("pretrain-afro/seed0/last.safetensors").exists());
+    assert!(task.join("pretrain-dynamo3d/seed0/encoder.safetensors").is_file(), "{}", logs());
     assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
     assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
     assert!(!task.join("afro/seed0/policy/last.safetensors").exists(), "no checkpoints are filed");
     let report = read(&results.join("report.md"));
     assert!(report.contains("dial-turn") && report.contains("afro") && report.contains("dp3"), "{report}");
+    assert!(report.contains("| dynamo3d |"), "{report}");
     assert!(report.contains("The paper's numbers"), "{report}");
     // The next campaign run moves on to the paper's second task.
     assert_eq!(next_task(&bin, &results, &Path::new(ROOT).join("configs/paper.toml")), "handle-press");

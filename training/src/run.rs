@@ -3,7 +3,7 @@
 //! rerunning the same command after a kill picks up where it stopped.
 //!
 //! Layout under `out`:
-//! - `demos/TASK.mcap` (shared by every method and seed),
+//! - `demos/TASK.mcap` (shared by every method and seed) and `demos/TASK.json` (how many were kept, how long it took),
 //! - `TASK/pretrain-KIND/seedN/` (`afro`, `dynamo3d`, `point_mae` or `pointdif`; shared by every method with that pretraining),
 //! - `TASK/METHOD/seedN/` with `summary.json`, `policy/` and a `pretrain` link to the shared pretraining.
 
