@@ -22,10 +22,12 @@ mkdir -p "$OUT"
 
 # A Warp kernel cache compiled here, cut to what a GPU loads: CUBIN and metadata (sources, objects, link inputs
 # and CPU builds stay here).
+# Takes the cache or its version folder: module folders are found by type, not depth (their files are named wp_*
+# too).
 trim_kernel_cache() {
   find "$1" \( -name '*.o' -o -name '*.cpp' -o -name '*.cu' \) -delete
-  rm -rf "$1"/*/lto
-  for d in "$1"/*/wp_*; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
+  find "$1" -type d -name lto -prune -exec rm -rf {} +
+  find "$1" -type d -name 'wp_*' | while read -r d; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
 }
 
 # Everything of a runs folder but the checkpoints (the reference U-Net's are gigabytes), as one archive
@@ -112,6 +114,9 @@ case $what in
     ;;
   join)  # join NAME PREFIX OUT: what setup does with each archive's parts, on its own
     join_parts "$2" "$3" "$4"
+    ;;
+  trim)  # trim DIR: a Warp kernel cache cut to what a GPU loads, as pack does
+    trim_kernel_cache "$2"
     ;;
   setup)
     set -e

@@ -232,3 +232,53 @@ fn setup_joins_an_archives_parts_by_name_and_names_a_missing_one() {
     assert!(msg.contains("xzpart00") && msg.contains("xzpart02") && !msg.contains("xzpart01"), "{msg}");
     assert!(msg.contains("parts.sha256"), "{msg}");
 }
+
+/// A Warp kernel cache is cut to what a GPU loads (CUBIN and metadata) whether it is given as the cache or as
+/// its version folder: module folders are found as folders (their files are also named `wp_*`).
+#[test]
+fn trimming_a_kernel_cache_keeps_the_cubin_modules_from_either_level() {
+    for level in ["", "1.18.0"] {
+        let dir = common::scratch("campaign", &format!("trim{}", level.len()));
+        let version = dir.join("1.18.0");
+        let gpu = version.join("wp_render_1c3b_50939fb");
+        let cpu = version.join("wp_render_1c3b_bee9d88");
+        for d in [&gpu, &cpu, &gpu.join("lto")] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        for f in [gpu.join("wp_render_1c3b_50939fb.sm90.cubin"), gpu.join("wp_render_1c3b_50939fb.meta")] {
+            std::fs::write(f, b"kept").unwrap();
+        }
+        for f in [gpu.join("wp_render_1c3b_50939fb.cu"), cpu.join("wp_render_1c3b_bee9d88.o"), cpu.join("a.meta")] {
+            std::fs::write(f, b"dropped").unwrap();
+        }
+        let mut c = script("device-gpu.sh");
+        c.arg("trim").arg(dir.join(level)).env("OUT", dir.join("out"));
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        let mut left: Vec<String> =
+            walk(&version).iter().map(|p| p.strip_prefix(&version).unwrap().display().to_string()).collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                "wp_render_1c3b_50939fb/wp_render_1c3b_50939fb.meta",
+                "wp_render_1c3b_50939fb/wp_render_1c3b_50939fb.sm90.cubin"
+            ],
+            "from level `{level}`"
+        );
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
