@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # On the device machine (no internet, no mujoco/mjx/warp/metaworld): install them from parts carried one call
 # at a time, then measure the MJX environments and the pipeline on the GPU.
-#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, 40 MiB parts)
+#   Locally: scripts/device-gpu.sh pack   (downloads the Python 3.12 wheels, unpacks them, xz, parts that each
+#            fit one call beside the working tree; `repart` cuts the same archives anew when the tree has grown)
 #   Device, back-to-back calls on a warm machine (a machine goes back ~30 s after a call):
-#     carry .device-p0, .device-p1, .device-p3 -> device-gpu.sh receive   (each stays on the machine, ignored)
-#     (MetaWorld jobs: also .device-p2 -> device-gpu.sh receive; Warp's CPU compiler, metaworld)
+#     carry .device-p0, then .device-p1, ... (every one pack made) -> device-gpu.sh receive   (each stays on the
+#     machine, ignored; the MetaWorld archive, Warp's CPU compiler and metaworld, is optional for Adroit jobs)
 #     carry .device     -> device-gpu.sh setup   (joins the parts, checks them against .device/parts.sha256,
 #                                                 unpacks, installs the afro wheel)
-#     (one folder per call: a call carries at most 64 MiB with the working tree, ~18 MiB)
-#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need .device-p2)
+#     (one folder per call: a call carries at most 64 MiB with the working tree, ~23 MiB)
+#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need the MetaWorld archive)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)
@@ -36,6 +37,33 @@ archive_results() {
   (cd "$1" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
+}
+# Cuts core.tar.xz and extra.tar.xz (in STAGE) into parts that each fit one call beside the working tree (a call
+# carries at most 64 MiB with it; 4 MiB are left for the tree to grow) and spreads them over .device-p0,
+# .device-p1, ... (largest first, each into the first folder with room); .device/parts.sha256 checks the joins.
+# CALL_BYTES and TREE_BYTES replace the limit and the tree's measured size (the tests use them).
+place_parts() {
+  local stage=$1 tree budget part size placed i
+  tree=${TREE_BYTES:-$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 stat -c %s | awk '{s += $1} END {print s}')}
+  budget=$(( ${CALL_BYTES:-$(( 60 * 1048576 ))} - tree ))
+  [ "$budget" -gt 0 ] || { echo "the working tree ($tree bytes) leaves no room for a part in a call" >&2; return 1; }
+  mkdir -p .device && (cd "$stage" && sha256sum core.tar.xz extra.tar.xz) > .device/parts.sha256
+  rm -f "$stage"/xzpart* "$stage"/extrapart*
+  split -b "$budget" -d "$stage/core.tar.xz" "$stage/xzpart"
+  split -b "$budget" -d "$stage/extra.tar.xz" "$stage/extrapart"
+  rm -rf .device-p[0-9]*
+  local -a room=()
+  while read -r size part; do
+    placed=
+    for i in "${!room[@]}"; do
+      if [ "${room[$i]}" -ge "$size" ]; then placed=$i; break; fi
+    done
+    if [ -z "$placed" ]; then placed=${#room[@]}; room+=("$budget"); mkdir -p ".device-p$placed"; fi
+    room[placed]=$(( room[placed] - size ))
+    mv "$part" ".device-p$placed/"
+  done < <(stat -c '%s %n' "$stage"/xzpart* "$stage"/extrapart* | sort -rn)
+  echo "parts of at most $budget bytes (the working tree is $tree) in ${#room[@]} folders, one call each:"
+  ls -la .device-p*
 }
 # Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
@@ -66,25 +94,15 @@ case $what in
     # Examples, tests and the studio web client are not needed to simulate or render.
     rm -rf "$stage/site/warp/examples" "$stage/site/warp/tests" "$stage/site/mujoco/mjx/test_data" \
       "$stage/site/mujoco/experimental/studio/web"
-    # Two archives: the core (all the Adroit experts need: MuJoCo, MJX, Warp's CUDA library, brax) in two parts,
-    # so an expert session needs two carries, and the rest (Warp's CPU compiler, metaworld, MuJoCo's studio),
-    # which only the MetaWorld jobs need, as a third part.
+    # Two archives: the core (all the Adroit experts need: MuJoCo, MJX, Warp's CUDA library, brax) and the rest
+    # (Warp's CPU compiler, metaworld, MuJoCo's studio), which only the MetaWorld jobs need.
     (
       cd "$stage"
       extra=(site/warp/bin/warp-clang.so site/mujoco/experimental site/metaworld site/metaworld-*.dist-info)
       tar -cf - "${extra[@]/#/--exclude=}" site | xz -7 -T2 > core.tar.xz
       tar -cf - "${extra[@]}" | xz -7 -T2 > extra.tar.xz
     )
-    # 40 MiB parts: a call carries at most 64 MiB with the working tree (~18 MiB). The core's two full parts
-    # go alone, the extra's full one alone, and the two remainders together (four calls in all).
-    split -b 40M -d "$stage/core.tar.xz" "$stage/xzpart"
-    split -b 40M -d "$stage/extra.tar.xz" "$stage/extrapart"
-    [ ! -e "$stage/xzpart03" ] && [ ! -e "$stage/extrapart02" ] || { echo "the archives outgrew four carries" >&2; exit 1; }
-    (cd "$stage" && sha256sum core.tar.xz extra.tar.xz) > .device/parts.sha256
-    for i in 0 1 2 3; do rm -rf ".device-p$i" && mkdir -p ".device-p$i"; done
-    mv "$stage/xzpart00" .device-p0/ && mv "$stage/xzpart01" .device-p1/ && mv "$stage/extrapart00" .device-p2/
-    mv "$stage"/xzpart02 "$stage"/extrapart01 .device-p3/
-    ls -la .device-p*
+    place_parts "$stage"
     # The Adroit scenes: gymnasium-robotics' asset files only (afro_envs finds the package without importing it).
     py="$(env -u AFRO_HOME target/debug/afro env-path)/bin/python"  # the project's venv (not the device's home)
     gr=$("$py" -c "import importlib.util as u; print(u.find_spec('gymnasium_robotics').submodule_search_locations[0])")
@@ -111,6 +129,13 @@ case $what in
     ;;
   receive)
     ls -la .device-p* 2>&1
+    ;;
+  repart)  # the archives of the last pack, cut anew for the working tree as it is now (no download)
+    set -e
+    stage=${STAGE:-/tmp/afro-gpu-stage}
+    mkdir -p "$stage"
+    join_parts core xzpart "$stage/core.tar.xz" && join_parts extra extrapart "$stage/extra.tar.xz"
+    place_parts "$stage"
     ;;
   join)  # join NAME PREFIX OUT: what setup does with each archive's parts, on its own
     join_parts "$2" "$3" "$4"
@@ -151,7 +176,7 @@ case $what in
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
-      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs .device-p2):', warp.is_cpu_available())"
+      warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs the MetaWorld archive):', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
     ;;
   bench)
@@ -324,7 +349,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|receive|setup|bench|parallel|realworld|protocol TASK|protocol-start TASK|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

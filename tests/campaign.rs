@@ -282,3 +282,62 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+/// `pack`/`repart` cut the archives into parts that each fit one call beside the working tree, spread over as
+/// few folders as first fit gives, and the parts join back into the archives, checked.
+#[test]
+fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
+    let dir = common::scratch("campaign", "repart");
+    let bytes = |n: u32, salt: u32| -> Vec<u8> {
+        (0..n).map(|i| ((i ^ salt).wrapping_mul(2_654_435_761) >> 11) as u8).collect()
+    };
+    let (core, extra) = (bytes(3_000, 1), bytes(2_300, 2));
+    // The archives as an earlier pack left them: one part each, and their checksums.
+    let stage = dir.join("stage");
+    std::fs::create_dir_all(&stage).unwrap();
+    std::fs::write(stage.join("core.tar.xz"), &core).unwrap();
+    std::fs::write(stage.join("extra.tar.xz"), &extra).unwrap();
+    let sums = Command::new("sha256sum").args(["core.tar.xz", "extra.tar.xz"]).current_dir(&stage).output().unwrap();
+    std::fs::create_dir_all(dir.join(".device")).unwrap();
+    std::fs::write(dir.join(".device/parts.sha256"), &sums.stdout).unwrap();
+    std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
+    std::fs::write(dir.join(".device-p0/xzpart00"), &core).unwrap();
+    std::fs::write(dir.join(".device-p0/extrapart00"), &extra).unwrap();
+    std::fs::remove_dir_all(&stage).unwrap();
+    // A call of 2,500 bytes beside a tree of 500: parts of at most 2,000 bytes.
+    let mut c = script("device-gpu.sh");
+    c.arg("repart").current_dir(&dir).env("OUT", dir.join("out")).env("STAGE", &stage);
+    c.env("CALL_BYTES", "2500").env("TREE_BYTES", "500");
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let mut folders: Vec<(String, u64)> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(".device-p"))
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                walk(&p).iter().map(|f| f.metadata().unwrap().len()).sum(),
+            )
+        })
+        .collect();
+    folders.sort();
+    // 5,300 bytes in parts of 2,000 and 1,000 (core) and 2,000 and 300 (extra): first fit, largest first, gives
+    // two folders of 2,000 and one of 1,300.
+    let want = [(".device-p0", 2000), (".device-p1", 2000), (".device-p2", 1300)].map(|(f, n)| (f.to_string(), n));
+    assert_eq!(folders, want, "{}", text(&o));
+    for (name, prefix, want) in [("core", "xzpart", &core), ("extra", "extrapart", &extra)] {
+        let mut c = script("device-gpu.sh");
+        c.args(["join", name, prefix, "joined"]).current_dir(&dir).env("OUT", dir.join("out"));
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{name}: {}", text(&o));
+        assert_eq!(&std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
+    }
+    // A tree that leaves no room is refused with its size.
+    let mut c = script("device-gpu.sh");
+    c.arg("repart").current_dir(&dir).env("OUT", dir.join("out")).env("STAGE", &stage);
+    c.env("CALL_BYTES", "2500").env("TREE_BYTES", "2600");
+    let o = c.output().unwrap();
+    assert!(!o.status.success() && text(&o).contains("the working tree (2600 bytes) leaves no room"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}
