@@ -18,6 +18,8 @@ found=$(for sum in "$tmp"/*/*/seed*/summary.json; do
   if [ -f "$sum" ]; then basename "$(dirname "$(dirname "$(dirname "$sum")")")"; fi
 done | sort -u)
 [ -n "$found" ] || { echo "no finished run in $tgz" >&2; exit 1; }
+# A protocol that stopped before its report run has no run.toml: a single task is then its task.
+if [ -z "$protocol_task" ] && [ "$(echo "$found" | wc -l)" -eq 1 ]; then protocol_task=$found; fi
 for task in $found; do
   if [ "$task" != "$protocol_task" ] && [ -d "$docs/$task" ]; then
     echo "$task: kept as filed before (this archive's logs are $protocol_task's)"; continue
@@ -28,7 +30,7 @@ for task in $found; do
   if [ "$task" = "$protocol_task" ]; then
     mkdir -p "$docs/$task/logs"
     cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs/" 2>/dev/null || true
-    cp "$tmp/run.toml" "$docs/$task/run.toml"
+    if [ -f "$tmp/run.toml" ]; then cp "$tmp/run.toml" "$docs/$task/run.toml"; fi
   fi
   echo "$machine" > "$docs/$task/machine.txt"
   echo "$task: $(find "$docs/$task" -name summary.json | wc -l) runs"
