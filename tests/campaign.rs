@@ -19,6 +19,21 @@ fn script(name: &str) -> Command {
     c
 }
 
+/// `scripts/device-gpu.sh ARGS` run in `dir`, as on the device (its relative `.device*` paths are `dir`'s).
+fn device_gpu(dir: &Path, args: &[&str]) -> Command {
+    let mut c = script("device-gpu.sh");
+    c.args(args).current_dir(dir).env("OUT", dir.join("out"));
+    c
+}
+
+/// `.device/parts.sha256` in `dir`, as `pack` writes it, for the archives `names` in `from`.
+fn record_checksums(dir: &Path, from: &Path, names: &[&str]) {
+    let sums = Command::new("sha256sum").args(names).current_dir(from).output().unwrap();
+    assert!(sums.status.success(), "{}", text(&sums));
+    std::fs::create_dir_all(dir.join(".device")).unwrap();
+    std::fs::write(dir.join(".device/parts.sha256"), &sums.stdout).unwrap();
+}
+
 /// A folder holding `python3`: `python3 -m afro ...` runs the binary under test (the wheel's entry point on the
 /// device), anything else the project's venv Python.
 fn device_python(dir: &Path) -> PathBuf {
@@ -207,20 +222,14 @@ fn setup_joins_an_archives_parts_by_name_and_names_a_missing_one() {
     let dir = common::scratch("campaign", "parts");
     let whole: Vec<u8> = (0..30_000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
     std::fs::write(dir.join("core.tar.xz"), &whole).unwrap();
-    let sums = Command::new("sha256sum").arg("core.tar.xz").current_dir(&dir).output().unwrap();
-    std::fs::create_dir_all(dir.join(".device")).unwrap();
-    std::fs::write(dir.join(".device/parts.sha256"), &sums.stdout).unwrap();
+    record_checksums(&dir, &dir, &["core.tar.xz"]);
     // Parts 00, 01, 02 carried in folders whose order is not theirs.
     for (part, folder) in [(0, "p3"), (1, "p0"), (2, "p1")] {
         let d = dir.join(format!(".device-{folder}"));
         std::fs::create_dir_all(&d).unwrap();
         std::fs::write(d.join(format!("xzpart0{part}")), &whole[part * 10_000..(part + 1) * 10_000]).unwrap();
     }
-    let join = || {
-        let mut c = script("device-gpu.sh");
-        c.args(["join", "core", "xzpart", "joined"]).current_dir(&dir).env("OUT", dir.join("out"));
-        c.output().unwrap()
-    };
+    let join = || device_gpu(&dir, &["join", "core", "xzpart", "joined"]).output().unwrap();
     let o = join();
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(std::fs::read(dir.join("joined")).unwrap(), whole);
@@ -251,9 +260,7 @@ fn trimming_a_kernel_cache_keeps_the_cubin_modules_from_either_level() {
         for f in [gpu.join("wp_render_1c3b_50939fb.cu"), cpu.join("wp_render_1c3b_bee9d88.o"), cpu.join("a.meta")] {
             std::fs::write(f, b"dropped").unwrap();
         }
-        let mut c = script("device-gpu.sh");
-        c.arg("trim").arg(dir.join(level)).env("OUT", dir.join("out"));
-        let o = c.output().unwrap();
+        let o = device_gpu(&dir, &["trim", dir.join(level).to_str().unwrap()]).output().unwrap();
         assert!(o.status.success(), "{}", text(&o));
         let mut left: Vec<String> =
             walk(&version).iter().map(|p| p.strip_prefix(&version).unwrap().display().to_string()).collect();
@@ -297,18 +304,17 @@ fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
     std::fs::create_dir_all(&stage).unwrap();
     std::fs::write(stage.join("core.tar.xz"), &core).unwrap();
     std::fs::write(stage.join("extra.tar.xz"), &extra).unwrap();
-    let sums = Command::new("sha256sum").args(["core.tar.xz", "extra.tar.xz"]).current_dir(&stage).output().unwrap();
-    std::fs::create_dir_all(dir.join(".device")).unwrap();
-    std::fs::write(dir.join(".device/parts.sha256"), &sums.stdout).unwrap();
+    record_checksums(&dir, &stage, &["core.tar.xz", "extra.tar.xz"]);
     std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
     std::fs::write(dir.join(".device-p0/xzpart00"), &core).unwrap();
     std::fs::write(dir.join(".device-p0/extrapart00"), &extra).unwrap();
     std::fs::remove_dir_all(&stage).unwrap();
     // A call of 2,500 bytes beside a tree of 500: parts of at most 2,000 bytes.
-    let mut c = script("device-gpu.sh");
-    c.arg("repart").current_dir(&dir).env("OUT", dir.join("out")).env("STAGE", &stage);
-    c.env("CALL_BYTES", "2500").env("TREE_BYTES", "500");
-    let o = c.output().unwrap();
+    let repart = |tree: &str| {
+        let mut c = device_gpu(&dir, &["repart"]);
+        c.env("STAGE", &stage).env("CALL_BYTES", "2500").env("TREE_BYTES", tree).output().unwrap()
+    };
+    let o = repart("500");
     assert!(o.status.success(), "{}", text(&o));
     let mut folders: Vec<(String, u64)> = std::fs::read_dir(&dir)
         .unwrap()
@@ -327,17 +333,12 @@ fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
     let want = [(".device-p0", 2000), (".device-p1", 2000), (".device-p2", 1300)].map(|(f, n)| (f.to_string(), n));
     assert_eq!(folders, want, "{}", text(&o));
     for (name, prefix, want) in [("core", "xzpart", &core), ("extra", "extrapart", &extra)] {
-        let mut c = script("device-gpu.sh");
-        c.args(["join", name, prefix, "joined"]).current_dir(&dir).env("OUT", dir.join("out"));
-        let o = c.output().unwrap();
+        let o = device_gpu(&dir, &["join", name, prefix, "joined"]).output().unwrap();
         assert!(o.status.success(), "{name}: {}", text(&o));
         assert_eq!(&std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
     }
     // A tree that leaves no room is refused with its size.
-    let mut c = script("device-gpu.sh");
-    c.arg("repart").current_dir(&dir).env("OUT", dir.join("out")).env("STAGE", &stage);
-    c.env("CALL_BYTES", "2500").env("TREE_BYTES", "2600");
-    let o = c.output().unwrap();
+    let o = repart("2600");
     assert!(!o.status.success() && text(&o).contains("the working tree (2600 bytes) leaves no room"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -32,6 +32,8 @@ pub struct DemoSettings {
     pub expert: Option<PathBuf>,
 }
 
+/// How making a demo set went; `afro run` keeps it beside the file (`TASK.json`) for runs that reuse the demos.
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct DemoSummary {
     pub kept: usize,
     pub candidates: usize,

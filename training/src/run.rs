@@ -51,8 +51,7 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
     crate::stage::check_split(&parallel, "demos.batch (at most demos.episodes)", settings.batch)?;
     let s = crate::demos::collect_on(py, t, &settings, &path, &parallel)?;
     eprintln!("demos: {} ({} of {} candidates kept, {:.0} s)", path.display(), s.kept, s.candidates, s.seconds);
-    let record = json!({"kept": s.kept, "candidates": s.candidates, "seconds": s.seconds});
-    afro_data::write_atomic(&demo_record_path(&path), record.to_string().as_bytes())?;
+    afro_data::write_atomic(&demo_record_path(&path), serde_json::to_string(&s)?.as_bytes())?;
     Ok((path, s.seconds))
 }
 
@@ -65,8 +64,7 @@ fn demo_record_path(demos: &Path) -> PathBuf {
 /// The seconds recorded when the demos were made; 0 where no record is (demos from elsewhere).
 fn recorded_demo_seconds(demos: &Path) -> f64 {
     let record = std::fs::read_to_string(demo_record_path(demos)).ok();
-    let value = record.and_then(|r| serde_json::from_str::<serde_json::Value>(&r).ok());
-    value.and_then(|v| v["seconds"].as_f64()).unwrap_or(0.0)
+    record.and_then(|r| serde_json::from_str::<crate::demos::DemoSummary>(&r).ok()).map_or(0.0, |s| s.seconds)
 }
 
 /// A task's demos as the stages use them.
