@@ -254,11 +254,39 @@ PY
     sleep "${WAIT:-20}"
     tail -n 5 "$runs/protocol.log"
     ;;
+  variants-start)
+    # variants-start TASK FILE: one `afro run` of TASK (configs/paper.toml, DP3 unless the line sets `methods`)
+    # per line of FILE ("NAME -s KEY=VALUE ..."), each in its own process session under $RUNS/NAME, side by side
+    # on the GPU (memory on demand). Follow with `protocol-wait SECONDS` (it waits for these too); file with
+    # scripts/gpu-variants.sh.
+    task=$2 runs=${RUNS:-$PWD/.device-runs-variants}
+    mkdir -p "$runs"
+    nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
+    cp "$3" "$runs/variants.txt"
+    while read -r name args; do
+      [ -n "$name" ] && [ "${name#\#}" = "$name" ] || continue
+      eval "sets=($args)"
+      mkdir -p "$runs/$name"
+      WARP_CACHE_PATH=$PWD/.device-warp PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
+        setsid nohup python3 -m afro run "${CONFIG:-configs/paper.toml}" --quiet -s "tasks=[\"$task\"]" \
+        -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}" > "$runs/$name.log" 2>&1 < /dev/null &
+      echo "started $name (pid $!): ${sets[*]}"
+    done < "$3"
+    ;;
+  stop)
+    # stop METHOD...: ends the named methods' pretraining or policy processes (e.g. one that cannot finish in the
+    # time left); the protocol goes on with the others and reports those that finished. The bracket in the
+    # pattern keeps pgrep from matching this command's own shell.
+    for m in "${@:2}"; do
+      pids=$(pgrep -f "[a]fro (pretrain|train-policy) .*--method $m\$" || true)
+      if [ -n "$pids" ]; then kill $pids && echo "stopped $m ($pids)"; else echo "no $m process"; fi
+    done
+    ;;
   protocol-wait)
     # Waits up to $2 seconds (or until the protocol is done), then returns its logs and result files.
     runs=${RUNS:-$PWD/.device-runs}
     end=$(( $(date +%s) + ${2:-500} ))
-    while [ "$(date +%s)" -lt "$end" ] && pgrep -f device-protocol.sh > /dev/null; do sleep 5; done
+    while [ "$(date +%s)" -lt "$end" ] && pgrep -f 'device-protocol.sh|afro run' > /dev/null; do sleep 5; done
     pgrep -fa "afro " | cut -c1-160 || echo "no afro process left"
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
     for log in "$runs"/*.log; do
@@ -349,7 +377,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|variants-start TASK FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

@@ -3,7 +3,8 @@
 # `device-gpu.sh protocol-start`, which sets the environment):
 #   [CONFIG=configs/paper.toml] [PRETRAINED="afro"] device-protocol.sh TASK RUNS_DIR [-s KEY=VALUE ...]
 # PRETRAINED lists the methods with a pretraining (afro, dynamo3d, point-mae, pointdif, ...): each one's
-# pretraining then policy runs as its own process beside DP3's; the card's memory is shared out evenly.
+# pretraining then policy runs as its own process beside DP3's; the card's memory is shared out evenly. The
+# report run at the end covers DP3 and the methods that finished.
 set -uo pipefail
 task=$1 runs=$2
 shift 2
@@ -26,7 +27,9 @@ for m in "${pretrained[@]}"; do
     python3 -m afro pretrain "${cfg[@]}" --method "$m" > "$runs/$m.log" 2>&1 || { stamp "$m done (exit $?)"; exit 1; }
     stamp "$m: policy"
     python3 -m afro train-policy "${cfg[@]}" --method "$m" >> "$runs/$m.log" 2>&1
-    stamp "$m done (exit $?)"
+    code=$?
+    stamp "$m done (exit $code)"
+    [ "$code" -eq 0 ] && touch "$runs/$m.done"
   ) &
   pids+=($!)
 done
@@ -40,6 +43,10 @@ for ck in "$runs/$task"/pretrain-*/seed*/last.safetensors; do
   python3 -m afro export encoder "$ck" --out "$(dirname "$ck")/encoder.safetensors" >> "$runs/export.log" 2>&1 \
     || stamp "the encoder export of $ck failed (export.log)"
 done
-methods=$(printf '"%s", ' dp3 "${pretrained[@]}")
+# The report run covers DP3 and the methods whose policy finished: one that failed or was stopped
+# (`device-gpu.sh stop METHOD`) would otherwise start its pretraining again here.
+finished=()
+for m in "${pretrained[@]}"; do [ -f "$runs/$m.done" ] && finished+=("$m"); done
+methods=$(printf '"%s", ' dp3 "${finished[@]}")
 python3 -m afro run "${cfg[@]}" -s "methods=[${methods%, }]" > "$runs/report.log" 2>&1
 stamp "report (exit $?)"

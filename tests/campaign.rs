@@ -64,6 +64,31 @@ fn next_task(bin: &Path, results: &Path, config: &Path) -> String {
     String::from_utf8(o.stdout).unwrap().trim().to_string()
 }
 
+/// Synthetic dial-turn demos and a tiny config over them (small networks, 1 pretraining and 2 policy epochs,
+/// evaluated twice on 2 MJX episodes of 8 steps, DynaMo-3D's sizes for a baseline) in `dir`: the config's path.
+fn tiny_dial_turn_config(dir: &Path) -> PathBuf {
+    // 3 synthetic episodes of 20 frames with dial-turn's sizes (agent_pos 9, action 4), 32 points a cloud.
+    let demos = dir.join("dial-turn.mcap");
+    common::write_sliding_boxes(&demos, "dial-turn", (9, 4), 3, 20, 32);
+    // Small networks, 1 pretraining and 2 policy epochs, evaluated twice on 2 MJX episodes of 8 steps.
+    let config = dir.join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "tasks = [\"dial-turn\"]\nmethods = [\"afro\", \"dp3\"]\nseeds = [0]\n[datasets]\ndial-turn = \"{}\"\n\
+             [demos]\npoints = 32\npoint_frame = \"crop\"\n[pretrain]\nepochs = 1\nbatch = 4\nwindow = 5\nlog_every = 1\n\
+             [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n\
+             [policy]\nepochs = 2\nbatch = 8\neval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\n\
+             log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n\
+             [pretrain.dynamo3d]\nframes = 3\nd_act = 4\n[pretrain.dynamo3d.inverse]\nhidden = 16\ndepth = 1\nheads = 2\n\
+             [pretrain.dynamo3d.forward]\nhidden = 16\ndepth = 1\nheads = 2\n",
+            demos.display()
+        ),
+    )
+    .unwrap();
+    config
+}
+
 #[test]
 fn the_campaign_picks_the_first_task_of_the_config_without_results() {
     let dir = common::scratch("campaign", "next");
@@ -88,31 +113,15 @@ fn the_campaign_picks_the_first_task_of_the_config_without_results() {
 fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report() {
     let dir = common::scratch("campaign", "protocol");
     let bin = device_python(&dir);
-    // 3 synthetic episodes of 20 frames with dial-turn's sizes (agent_pos 9, action 4), 32 points a cloud.
-    let demos = dir.join("dial-turn.mcap");
-    common::write_sliding_boxes(&demos, "dial-turn", (9, 4), 3, 20, 32);
-    // Small networks, 1 pretraining and 2 policy epochs, evaluated twice on 2 MJX episodes of 8 steps.
-    let config = dir.join("tiny.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "tasks = [\"dial-turn\"]\nmethods = [\"afro\", \"dp3\"]\nseeds = [0]\n[datasets]\ndial-turn = \"{}\"\n\
-             [demos]\npoints = 32\npoint_frame = \"crop\"\n[pretrain]\nepochs = 1\nbatch = 4\nwindow = 5\nlog_every = 1\n\
-             [pretrain.model]\ninterval = 2\n[pretrain.model.fdm]\nhidden = 32\ndepth = 1\nheads = 2\n\
-             [policy]\nepochs = 2\nbatch = 8\neval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\n\
-             log_every = 1\n[policy.model.unet]\ndown_dims = [16, 32]\n\
-             [pretrain.dynamo3d]\nframes = 3\nd_act = 4\n[pretrain.dynamo3d.inverse]\nhidden = 16\ndepth = 1\nheads = 2\n\
-             [pretrain.dynamo3d.forward]\nhidden = 16\ndepth = 1\nheads = 2\n",
-            demos.display()
-        ),
-    )
-    .unwrap();
+    let config = tiny_dial_turn_config(&dir);
     let runs = dir.join("runs");
     std::fs::create_dir_all(&runs).unwrap();
     let log = std::fs::File::create(runs.join("protocol.log")).unwrap();
     let mut c = script("device-protocol.sh");
-    // A baseline beside AFRO and DP3, as `PRETRAINED="afro dynamo3d" device-gpu.sh protocol-start` runs it.
-    c.arg("dial-turn").arg(&runs).env("CONFIG", &config).env("PRETRAINED", "afro dynamo3d");
+    // A baseline beside AFRO and DP3, as `PRETRAINED="afro dynamo3d" device-gpu.sh protocol-start` runs it, and a
+    // method that fails (as one stopped with `device-gpu.sh stop` does): the report run must leave it out rather
+    // than start it again.
+    c.arg("dial-turn").arg(&runs).env("CONFIG", &config).env("PRETRAINED", "afro dynamo3d nosuch");
     c.stdout(log.try_clone().unwrap()).stderr(log);
     with_path(&mut c, &bin);
     let status = c.status().unwrap();
@@ -130,8 +139,10 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
         let (i, j) = (protocol.find(a), protocol.find(b));
         assert!(i.is_some() && j.is_some() && i < j, "`{a}` before `{b}`:\n{}", logs());
     }
-    // The pretrained methods beside DP3 share the card's memory evenly (three processes).
-    assert!(protocol.contains("3 processes, each 0.3 of the GPU's memory"), "{protocol}");
+    // The pretrained methods beside DP3 share the card's memory evenly (four processes: 0.9 / 4).
+    assert!(protocol.contains("4 processes, each 0.23 of the GPU's memory"), "{protocol}");
+    assert!(protocol.contains("nosuch done (exit") && !protocol.contains("nosuch: policy"), "{protocol}");
+    assert!(read(&runs.join("report.log")).contains("run 3/3"), "dp3, afro, dynamo3d only:\n{}", logs());
     assert!(protocol.find("dynamo3d: pretraining") < protocol.find("dynamo3d: policy"), "{protocol}");
     for line in ["afro done (exit 0)", "dynamo3d done (exit 0)", "dp3 done (exit 0)", "report (exit 0)"] {
         assert!(protocol.contains(line), "{line}:\n{}", logs());
@@ -171,7 +182,7 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert!(!task.join("afro/seed0/policy/last.safetensors").exists(), "no checkpoints are filed");
     let report = read(&results.join("report.md"));
     assert!(report.contains("dial-turn") && report.contains("afro") && report.contains("dp3"), "{report}");
-    assert!(report.contains("| dynamo3d |"), "{report}");
+    assert!(report.contains("| dynamo3d |") && !report.contains("nosuch"), "{report}");
     assert!(report.contains("The paper's numbers"), "{report}");
     // The next campaign run moves on to the paper's second task.
     assert_eq!(next_task(&bin, &results, &Path::new(ROOT).join("configs/paper.toml")), "handle-press");
@@ -212,6 +223,56 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert_eq!(read(&hp.join("logs/protocol.log")), "the second protocol\n");
     assert!(read(&hp.join("run.toml")).contains("\"handle-press\""));
     assert!(hp.join("afro/seed0/summary.json").is_file() && hp.join("dp3/seed0/policy/eval.jsonl").is_file());
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// `device-gpu.sh variants-start` runs one `afro run` per line of a variants file side by side (DP3 unless a
+/// line names its methods), `protocol-wait` waits for them, and `scripts/gpu-variants.sh` files each variant under
+/// its own folder with the settings it ran with and one table over all.
+#[test]
+fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
+    let dir = common::scratch("campaign", "variants");
+    let bin = device_python(&dir);
+    let config = tiny_dial_turn_config(&dir);
+    let variants = dir.join("variants.txt");
+    std::fs::write(
+        &variants,
+        "# a comment line\nbase\nddim011 -s policy.model.sampler.ddim_update='\"diffusers_0_11\"'\n\
+         frozen -s 'methods=[\"random-frozen\"]'\n",
+    )
+    .unwrap();
+    let runs = dir.join("runs");
+    let mut c = device_gpu(&dir, &["variants-start", "dial-turn", variants.to_str().unwrap()]);
+    c.env("RUNS", &runs).env("CONFIG", &config);
+    with_path(&mut c, &bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(text(&o).matches("started ").count(), 3, "{}", text(&o));
+    let mut c = device_gpu(&dir, &["protocol-wait", "900"]);
+    c.env("RUNS", &runs);
+    with_path(&mut c, &bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let read = |p: &Path| std::fs::read_to_string(p).unwrap_or_else(|e| format!("{}: {e}", p.display()));
+    let logs = || ["base", "ddim011", "frozen"].map(|n| read(&runs.join(format!("{n}.log")))).join("\n");
+    let docs = dir.join("docs");
+    let mut c = script("gpu-variants.sh");
+    c.arg(dir.join("out/runs.tgz")).arg("CPU test").env("DOCS", &docs).env("AFRO", AFRO);
+    with_path(&mut c, &bin);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}\n{}", text(&o), logs());
+    for (name, method) in [("base", "dp3"), ("ddim011", "dp3"), ("frozen", "random-frozen")] {
+        let run = docs.join(name).join("dial-turn");
+        assert!(run.join(method).join("seed0/summary.json").is_file(), "{name}:\n{}", logs());
+        let sampler = read(&run.join("run.toml")).contains("ddim_update = \"diffusers_0_11\"");
+        assert_eq!(sampler, name == "ddim011", "{name}'s stored config");
+        assert_eq!(read(&run.join("machine.txt")).trim(), "CPU test");
+    }
+    let table = read(&docs.join("variants.md"));
+    for row in ["| base | `` | dp3 | 2 |", "| ddim011 | `-s policy.model.sampler.ddim_update", "| frozen |"] {
+        assert!(table.contains(row), "{row}:\n{table}");
+    }
+    assert!(table.contains("| random-frozen | 2 |"), "{table}");
     let _ = std::fs::remove_dir_all(dir);
 }
 

@@ -302,6 +302,19 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("success") && text(&o).contains("/2)"), "{}", text(&o));
+    assert!(text(&o).contains("acting with DDIM update textbook"), "the trained-with sampler: {}", text(&o));
+    // The same parameters act with the other DDIM update when asked; an unknown one is refused with the choices.
+    let eval = |update: &str| {
+        afro()
+            .args(["eval", ck.to_str().unwrap(), "--episodes", "2", "--batch", "2", "--ddim-update", update])
+            .output()
+            .unwrap()
+    };
+    let o = eval("diffusers_0_11");
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("acting with DDIM update diffusers_0_11"), "{}", text(&o));
+    let o = eval("ddpm");
+    assert!(!o.status.success() && text(&o).contains("unknown DDIM update `ddpm` (textbook, diffusers_0_11)"));
     let _ = std::fs::remove_dir_all(dir);
 }
 

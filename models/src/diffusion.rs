@@ -83,6 +83,18 @@ pub enum DdimUpdate {
     Diffusers011,
 }
 
+impl DdimUpdate {
+    pub const ALL: [DdimUpdate; 2] = [DdimUpdate::Textbook, DdimUpdate::Diffusers011];
+
+    /// The config's spelling (`policy.model.sampler.ddim_update`).
+    pub fn name(self) -> &'static str {
+        match self {
+            DdimUpdate::Textbook => "textbook",
+            DdimUpdate::Diffusers011 => "diffusers_0_11",
+        }
+    }
+}
+
 /// A diffusion sampler with diffusers' defaults as DP3 configures them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -158,6 +158,18 @@ pub struct EvalArgs {
     /// Devices to split each batch's environments over (0: all visible; the batch must split evenly).
     #[arg(long)]
     pub devices: Option<usize>,
+    /// Act with this DDIM update instead of the checkpoint's (`textbook` or `diffusers_0_11`): sampling only,
+    /// so the same parameters compare the two samplers on the same episodes.
+    #[arg(long, value_parser = parse_ddim_update)]
+    pub ddim_update: Option<afro_models::diffusion::DdimUpdate>,
+}
+
+fn parse_ddim_update(s: &str) -> Result<afro_models::diffusion::DdimUpdate, String> {
+    use afro_models::diffusion::DdimUpdate;
+    DdimUpdate::ALL.into_iter().find(|u| u.name() == s).ok_or_else(|| {
+        let names: Vec<_> = DdimUpdate::ALL.iter().map(|u| u.name()).collect();
+        format!("unknown DDIM update `{s}` ({})", names.join(", "))
+    })
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
@@ -174,15 +186,17 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             batch: a.batch,
             seed: a.seed,
             devices: a.devices,
+            ddim_update: a.ddim_update,
         };
-        let (task, r) = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
+        let (task, update, r) = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let n = r.success.iter().filter(|s| **s).count();
         println!(
-            "{}: {task} success {:.1}% ({n}/{}) in {:.0} s",
+            "{}: {task} success {:.1}% ({n}/{}) in {:.0} s, acting with DDIM update {}",
             a.checkpoint.display(),
             100.0 * n as f64 / r.success.len() as f64,
             r.success.len(),
-            t0.elapsed().as_secs_f64()
+            t0.elapsed().as_secs_f64(),
+            update.name()
         );
         Ok(())
     })

@@ -451,15 +451,19 @@ pub struct EvalRequest {
     pub seed: Option<u64>,
     /// Devices to split each batch's episodes over (None: one; 0: all visible).
     pub devices: Option<usize>,
+    /// The DDIM update to act with in place of the one trained with (acting only: the parameters do not
+    /// depend on it), so one checkpoint compares samplers on the same episodes.
+    pub ddim_update: Option<afro_models::diffusion::DdimUpdate>,
 }
 
 /// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
-/// asked otherwise, the task and episodes come from the checkpoint itself. Returns the task and the result.
+/// asked otherwise, the task, episodes and DDIM update come from the checkpoint itself. Returns the task, the DDIM
+/// update it acted with and the result.
 pub fn evaluate_checkpoint(
     py: Python<'_>,
     path: &Path,
     request: &EvalRequest,
-) -> anyhow::Result<(String, afro_envs::evaluate::EvalResult)> {
+) -> anyhow::Result<(String, afro_models::diffusion::DdimUpdate, afro_envs::evaluate::EvalResult)> {
     let describe = afro_lowering::error::py_error(py);
     let ck = Checkpoint::load(path)?;
     if ck.meta.kind != "policy" {
@@ -470,8 +474,11 @@ pub fn evaluate_checkpoint(
     let stored = |key: &str| -> anyhow::Result<toml::Value> {
         identity.get(key).cloned().with_context(|| format!("{}: the stored config has no [{key}]", path.display()))
     };
-    let model: PolicyConfig =
+    let mut model: PolicyConfig =
         stored("model")?.try_into().with_context(|| format!("{}: the stored policy model config", path.display()))?;
+    if let Some(update) = request.ddim_update {
+        model.sampler.ddim_update = update;
+    }
     let stage: PolicyStageConfig =
         stored("policy")?.try_into().with_context(|| format!("{}: the stored policy settings", path.display()))?;
     // Keys a checkpoint from before they existed lacks: their default then.
@@ -524,5 +531,5 @@ pub fn evaluate_checkpoint(
         .evaluator
         .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
         .map_err(describe)?;
-    Ok((task.to_string(), result))
+    Ok((task.to_string(), model.sampler.ddim_update, result))
 }

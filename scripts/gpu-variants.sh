@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Files what `device-gpu.sh variants-start` + `protocol-wait` returned (runs.tgz: one out directory per variant,
+# NAME/, with its log NAME.log and the variants file): each variant through gpu-results.sh into
+# $DOCS/NAME/ (its own report), then one table over the variants (best / top-3 / top-5 success per method).
+#   scripts/gpu-variants.sh FILES_AT/runs.tgz "NVIDIA H200, 2026-12-20" [DOCS=docs/results-variants/TASK]
+set -euo pipefail
+tgz=$1 machine=${2:?say which machine and date the run came from}
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+tar -C "$tmp" -xzf "$tgz"
+[ -f "$tmp/variants.txt" ] || { echo "$tgz holds no variants.txt: not a variants-start run" >&2; exit 1; }
+names=$(grep -v '^#' "$tmp/variants.txt" | awk 'NF {print $1}')
+task=$(for n in $names; do ls "$tmp/$n" 2>/dev/null || true; done | grep -v '^demos$\|^report$\|\.toml$' | sort -u | head -1)
+docs=${DOCS:-docs/results-variants/$task}
+mkdir -p "$docs"
+cp "$tmp/variants.txt" "$docs/variants.txt"
+for n in $names; do
+  [ -d "$tmp/$n" ] || { echo "$n: nothing came back"; continue; }
+  # gpu-results.sh takes one protocol's archive: the variant's out directory with its log at the root.
+  cp "$tmp/$n.log" "$tmp/$n/$n.log" 2>/dev/null || true
+  tar -C "$tmp/$n" -czf "$tmp/$n.tgz" .
+  DOCS="$docs/$n" scripts/gpu-results.sh "$tmp/$n.tgz" "$machine" | sed "s/^/$n: /"
+done
+python3 - "$docs" $names <<'PY'
+import json, pathlib, sys
+docs, names = pathlib.Path(sys.argv[1]), sys.argv[2:]
+settings = {l.split()[0]: " ".join(l.split()[1:]) for l in (docs / "variants.txt").read_text().splitlines()
+            if l.strip() and not l.startswith("#")}
+rows = ["| variant | settings | method | evaluations | best | top-3 | top-5 |", "|---|---|---|---|---|---|---|"]
+for n in names:
+    for ev in sorted((docs / n).glob("*/*/seed*/policy/eval.jsonl")):
+        rates = sorted((100 * json.loads(l)["success_rate"] for l in ev.read_text().splitlines() if l.strip()),
+                       reverse=True)
+        top = lambda k: sum(rates[:k]) / min(k, len(rates))
+        rows.append(f"| {n} | `{settings.get(n, '')}` | {ev.parts[-4]} | {len(rates)} | {rates[0]:.0f} | "
+                    f"{top(3):.1f} | {top(5):.1f} |")
+table = "\n".join(rows) + "\n"
+(docs / "variants.md").write_text(table)
+print(table)
+PY
