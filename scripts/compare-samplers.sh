@@ -29,9 +29,10 @@ for r in rows:
     by.setdefault(r["checkpoint"], {})[r["ddim_update"]] = r
 lines = ["| checkpoint | episodes | textbook | diffusers_0_11 | difference |", "|---|---|---|---|---|"]
 for ck, u in by.items():
+    name = "/".join(pathlib.Path(ck).parts[-5:])  # TASK/METHOD/seedN/policy/FILE, wherever the runs are
     t, d = u.get("textbook"), u.get("diffusers_0_11")
     if t and d:
-        lines.append(f"| `{ck}` | {t['episodes']} | {100 * t['success_rate']:.0f} | {100 * d['success_rate']:.0f} | "
+        lines.append(f"| `{name}` | {t['episodes']} | {100 * t['success_rate']:.0f} | {100 * d['success_rate']:.0f} | "
                      f"{100 * (d['success_rate'] - t['success_rate']):+.0f} |")
 (out / "samplers.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))

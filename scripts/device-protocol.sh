@@ -50,3 +50,15 @@ for m in "${pretrained[@]}"; do [ -f "$runs/$m.done" ] && finished+=("$m"); done
 methods=$(printf '"%s", ' dp3 "${finished[@]}")
 python3 -m afro run "${cfg[@]}" -s "methods=[${methods%, }]" > "$runs/report.log" 2>&1
 stamp "report (exit $?)"
+# SAMPLERS=N: each finished policy's last checkpoint evaluated on N episodes with both DDIM updates (the same
+# parameters and episodes; scripts/compare-samplers.sh), into $runs/samplers-TASK/.
+if [ -n "${SAMPLERS:-}" ]; then
+  cks=()
+  for m in dp3 "${finished[@]}"; do
+    ck="$runs/$task/$m/seed0/policy/last.safetensors"
+    [ -f "$ck" ] && cks+=("$ck")
+  done
+  AFRO="python3 -m afro" EPISODES=$SAMPLERS scripts/compare-samplers.sh "$runs/samplers-$task" "${cks[@]}" \
+    > "$runs/samplers.log" 2>&1
+  stamp "samplers (exit $?)"
+fi

@@ -28,6 +28,8 @@ for task in $found; do
   (cd "$tmp" && find "$task" \( -name summary.json -o -name probes.json -o -name eval.jsonl -o -name metrics.jsonl \
     -o -name config.toml -o -name encoder.safetensors \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)
   if [ "$task" = "$protocol_task" ]; then
+    # The DDIM updates compared on the same policies (`SAMPLERS=N protocol-start`), where the run made them.
+    if [ -d "$tmp/samplers-$task" ]; then cp -r "$tmp/samplers-$task" "$docs/$task/samplers"; fi
     mkdir -p "$docs/$task/logs"
     cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs/" 2>/dev/null || true
     if [ -f "$tmp/run.toml" ]; then cp "$tmp/run.toml" "$docs/$task/run.toml"; fi

@@ -122,6 +122,8 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     // method that fails (as one stopped with `device-gpu.sh stop` does): the report run must leave it out rather
     // than start it again.
     c.arg("dial-turn").arg(&runs).env("CONFIG", &config).env("PRETRAINED", "afro dynamo3d nosuch");
+    // Each finished policy then acts with both DDIM updates on the same 2 episodes.
+    c.env("SAMPLERS", "2");
     c.stdout(log.try_clone().unwrap()).stderr(log);
     with_path(&mut c, &bin);
     let status = c.status().unwrap();
@@ -178,6 +180,15 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert!(!task.join("pretrain-afro/seed0/last.safetensors").exists());
     assert!(task.join("pretrain-dynamo3d/seed0/encoder.safetensors").is_file(), "{}", logs());
     assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
+    assert!(protocol.contains("samplers (exit 0)"), "{}", read(&runs.join("samplers.log")));
+    let samplers = read(&task.join("samplers/samplers.md"));
+    for method in ["dp3", "afro", "dynamo3d"] {
+        let row = format!("| `dial-turn/{method}/seed0/policy/last.safetensors` | 2 |");
+        assert!(samplers.contains(&row), "{row}:\n{samplers}");
+    }
+    let evaluations = read(&task.join("samplers/samplers.jsonl"));
+    assert_eq!(evaluations.lines().count(), 6, "3 policies x 2 updates:\n{evaluations}");
+    assert!(evaluations.contains("\"ddim_update\": \"diffusers_0_11\""), "{evaluations}");
     assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
     assert!(!task.join("afro/seed0/policy/last.safetensors").exists(), "no checkpoints are filed");
     let report = read(&results.join("report.md"));
@@ -273,6 +284,32 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
         assert!(table.contains(row), "{row}:\n{table}");
     }
     assert!(table.contains("| random-frozen | 2 |"), "{table}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// `device-gpu.sh stop METHOD` ends that method's processes and no other (nor the shell that runs it, whose own
+/// command line names the method too).
+#[test]
+fn stop_ends_the_named_methods_processes_only() {
+    let dir = common::scratch("campaign", "stop");
+    let sleeper = |method: &str| {
+        // A process whose command line reads like the protocol's `python3 -m afro pretrain ... --method M`.
+        Command::new("python3")
+            .args(["-c", "import time; time.sleep(120)", "afro", "pretrain", "--quiet", "--method", method])
+            .spawn()
+            .unwrap()
+    };
+    let (mut baseline, mut afro) = (sleeper("dynamo3d"), sleeper("afro"));
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let o = device_gpu(&dir, &["stop", "dynamo3d", "pointdif"]).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains(&format!("stopped dynamo3d ({})", baseline.id())), "{}", text(&o));
+    assert!(text(&o).contains("no pointdif process"), "{}", text(&o));
+    let status = baseline.wait().unwrap();
+    assert!(!status.success(), "dynamo3d was ended by a signal");
+    assert!(afro.try_wait().unwrap().is_none(), "afro runs on");
+    afro.kill().unwrap();
+    let _ = afro.wait();
     let _ = std::fs::remove_dir_all(dir);
 }
 
