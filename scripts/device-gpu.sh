@@ -38,6 +38,12 @@ archive_results() {
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
 }
+# detached LOG CMD...: CMD in its own process session (setsid), so it runs on between calls while the machine is
+# held, with the MetaWorld kernels carried here, unbuffered output and JAX's compile log (the profile's source).
+detached() {
+  local log=$1; shift
+  WARP_CACHE_PATH=$PWD/.device-warp PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 setsid nohup "$@" > "$log" 2>&1 < /dev/null &
+}
 # Cuts core.tar.xz and extra.tar.xz (in STAGE) into parts that each fit one call beside the working tree (a call
 # carries at most 64 MiB with it; 4 MiB are left for the tree to grow) and spreads them over .device-p0,
 # .device-p1, ... (largest first, each into the first folder with room); .device/parts.sha256 checks the joins.
@@ -249,8 +255,7 @@ PY
     nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
     { echo "PRETRAINED=${PRETRAINED:-afro}"; printf '%s\n' "${@:3}"; } > "$runs/extra-args.txt"
     # PRETRAINED (default "afro") names the methods run beside DP3, e.g. "afro dynamo3d point-mae pointdif".
-    WARP_CACHE_PATH=$PWD/.device-warp PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 \
-      setsid nohup scripts/device-protocol.sh "$task" "$runs" "${@:3}" > "$runs/protocol.log" 2>&1 < /dev/null &
+    detached "$runs/protocol.log" scripts/device-protocol.sh "$task" "$runs" "${@:3}"
     sleep "${WAIT:-20}"
     tail -n 5 "$runs/protocol.log"
     ;;
@@ -267,9 +272,8 @@ PY
       [ -n "$name" ] && [ "${name#\#}" = "$name" ] || continue
       eval "sets=($args)"
       mkdir -p "$runs/$name"
-      WARP_CACHE_PATH=$PWD/.device-warp PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
-        setsid nohup python3 -m afro run "${CONFIG:-configs/paper.toml}" --quiet -s "tasks=[\"$task\"]" \
-        -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}" > "$runs/$name.log" 2>&1 < /dev/null &
+      XLA_PYTHON_CLIENT_PREALLOCATE=false detached "$runs/$name.log" python3 -m afro run "${CONFIG:-configs/paper.toml}" \
+        --quiet -s "tasks=[\"$task\"]" -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}"
       echo "started $name (pid $!): ${sets[*]}"
     done < "$3"
     ;;
@@ -286,7 +290,7 @@ PY
     # Waits up to $2 seconds (or until the protocol is done), then returns its logs and result files.
     runs=${RUNS:-$PWD/.device-runs}
     end=$(( $(date +%s) + ${2:-500} ))
-    while [ "$(date +%s)" -lt "$end" ] && pgrep -f 'device-protocol.sh|afro run' > /dev/null; do sleep 5; done
+    while [ "$(date +%s)" -lt "$end" ] && pgrep -f '[d]evice-protocol.sh|[a]fro run' > /dev/null; do sleep 5; done
     pgrep -fa "afro " | cut -c1-160 || echo "no afro process left"
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
     for log in "$runs"/*.log; do

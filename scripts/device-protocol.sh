@@ -55,8 +55,7 @@ stamp "report (exit $?)"
 if [ -n "${SAMPLERS:-}" ]; then
   cks=()
   for m in dp3 "${finished[@]}"; do
-    ck="$runs/$task/$m/seed0/policy/last.safetensors"
-    [ -f "$ck" ] && cks+=("$ck")
+    for ck in "$runs/$task/$m"/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
   done
   AFRO="python3 -m afro" EPISODES=$SAMPLERS scripts/compare-samplers.sh "$runs/samplers-$task" "${cks[@]}" \
     > "$runs/samplers.log" 2>&1

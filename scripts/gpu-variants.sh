@@ -21,19 +21,22 @@ for n in $names; do
   tar -C "$tmp/$n" -czf "$tmp/$n.tgz" .
   DOCS="$docs/$n" scripts/gpu-results.sh "$tmp/$n.tgz" "$machine" | sed "s/^/$n: /"
 done
+# The scores are each variant's report's (report.csv, written by gpu-results.sh's `afro report`): one row per run.
 python3 - "$docs" $names <<'PY'
-import json, pathlib, sys
+import csv, pathlib, sys
 docs, names = pathlib.Path(sys.argv[1]), sys.argv[2:]
 settings = {l.split()[0]: " ".join(l.split()[1:]) for l in (docs / "variants.txt").read_text().splitlines()
             if l.strip() and not l.startswith("#")}
 rows = ["| variant | settings | method | evaluations | best | top-3 | top-5 |", "|---|---|---|---|---|---|---|"]
 for n in names:
-    for ev in sorted((docs / n).glob("*/*/seed*/policy/eval.jsonl")):
-        rates = sorted((100 * json.loads(l)["success_rate"] for l in ev.read_text().splitlines() if l.strip()),
-                       reverse=True)
-        top = lambda k: sum(rates[:k]) / min(k, len(rates))
-        rows.append(f"| {n} | `{settings.get(n, '')}` | {ev.parts[-4]} | {len(rates)} | {rates[0]:.0f} | "
-                    f"{top(3):.1f} | {top(5):.1f} |")
+    report = docs / n / "report.csv"
+    if not report.is_file():
+        continue
+    for r in csv.DictReader(report.open()):
+        if not r["best"]:
+            continue  # a run with no evaluation
+        rows.append(f"| {n} | `{settings.get(n, '')}` | {r['method']} | {r['evaluations']} | "
+                    f"{100 * float(r['best']):.0f} | {100 * float(r['top3']):.1f} | {100 * float(r['top5']):.1f} |")
 table = "\n".join(rows) + "\n"
 (docs / "variants.md").write_text(table)
 print(table)
