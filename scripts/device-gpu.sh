@@ -38,6 +38,18 @@ archive_results() {
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
 }
+# Every policy's point-cloud encoder (and a pretraining's that device-protocol.sh has not exported yet) as a
+# small PyTorch-named file beside its checkpoint, so archive_results brings it back: the object probe
+# (scripts/probe_object.py) compares what end-to-end DP3 and fine-tuning learned with the frozen encoders.
+# Re-exported when the checkpoint is newer (a policy still training is exported as it stands).
+export_encoders() {
+  find "$1" -name last.safetensors \( -path '*/policy/*' -o -path '*/pretrain-*' \) | while read -r ck; do
+    out=$(dirname "$ck")/encoder.safetensors
+    [ "$out" -nt "$ck" ] && continue
+    python3 -m afro export encoder "$ck" --out "$out" > /dev/null 2>> "$1/export.log" \
+      || echo "the encoder export of $ck failed ($1/export.log)"
+  done
+}
 # detached LOG CMD...: CMD in its own process session (setsid), so it runs on between calls while the machine is
 # held, with the MetaWorld kernels carried here, unbuffered output and JAX's compile log (the profile's source).
 detached() {
@@ -178,7 +190,7 @@ case $what in
     done
     # brax's PPO imports ml_collections, which the device's Python lacks (pure Python; its PyYAML is there).
     for w in .device/ml_collections-*.whl; do [ -f "$w" ] && python3 -m pip install -q --no-deps --no-index --target "$SITE" "$w"; done
-    python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" .device/PyYAML-*.whl
+    python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" .device/[Pp][Yy][Yy][Aa][Mm][Ll]-*.whl
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
@@ -298,6 +310,7 @@ PY
       # Compiles of a second or more, and the stage lines (Warp's module loads left out).
       grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
     done
+    export_encoders "$runs"
     archive_results "$runs"
     if [ -n "${CACHES:-}" ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.

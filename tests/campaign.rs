@@ -278,6 +278,11 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
         let sampler = read(&run.join("run.toml")).contains("ddim_update = \"diffusers_0_11\"");
         assert_eq!(sampler, name == "ddim011", "{name}'s stored config");
         assert_eq!(read(&run.join("machine.txt")).trim(), "CPU test");
+        // Each policy's encoder comes back beside its evaluations (AFRO's `VisEncoder` names), its checkpoint not.
+        let policy = run.join(method).join("seed0/policy");
+        let encoder = std::fs::read(policy.join("encoder.safetensors")).unwrap_or_default();
+        assert!(String::from_utf8_lossy(&encoder).contains("\"extractor.mlp.0.weight\""), "{name}:\n{}", logs());
+        assert!(!policy.join("last.safetensors").exists());
     }
     let table = read(&docs.join("variants.md"));
     for row in ["| base | `` | dp3 | 2 |", "| ddim011 | `-s policy.model.sampler.ddim_update", "| frozen |"] {
