@@ -31,24 +31,25 @@ trim_kernel_cache() {
   find "$1" -type d -name 'wp_*' | while read -r d; do compgen -G "$d/*.cubin" > /dev/null || rm -rf "$d"; done
 }
 
-# Everything of a runs folder but the checkpoints (the reference U-Net's are gigabytes), as one archive
-# $OUT/runs.tgz (the device's file return refuses deep folders); the pretrained encoder alone comes along.
-archive_results() {
-  (cd "$1" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
-    -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
-    -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
-}
-# Every policy's point-cloud encoder (and a pretraining's that device-protocol.sh has not exported yet) as a
-# small PyTorch-named file beside its checkpoint, so archive_results brings it back: the object probe
+# Every pretraining's and every policy's point-cloud encoder as a small PyTorch-named file beside its checkpoint,
+# so archive_results brings it back without the checkpoint: the object probe
 # (scripts/probe_object.py) compares what end-to-end DP3 and fine-tuning learned with the frozen encoders.
 # Re-exported when the checkpoint is newer (a policy still training is exported as it stands).
 export_encoders() {
   find "$1" -name last.safetensors \( -path '*/policy/*' -o -path '*/pretrain-*' \) | while read -r ck; do
     out=$(dirname "$ck")/encoder.safetensors
     [ "$out" -nt "$ck" ] && continue
-    python3 -m afro export encoder "$ck" --out "$out" > /dev/null 2>> "$1/export.log" \
+    python3 -m afro export encoder "$ck" --out "$out" < /dev/null > /dev/null 2>> "$1/export.log" \
       || echo "the encoder export of $ck failed ($1/export.log)"
   done
+}
+# Everything of a runs folder but the checkpoints (the reference U-Net's are gigabytes), as one archive
+# $OUT/runs.tgz (the device's file return refuses deep folders); the encoders alone come along (above).
+archive_results() {
+  export_encoders "$1"
+  (cd "$1" && find . -type f \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.csv' \
+    -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
+    -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
 }
 # detached LOG CMD...: CMD in its own process session (setsid), so it runs on between calls while the machine is
 # held, with the MetaWorld kernels carried here, unbuffered output and JAX's compile log (the profile's source).
@@ -310,7 +311,6 @@ PY
       # Compiles of a second or more, and the stage lines (Warp's module loads left out).
       grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
     done
-    export_encoders "$runs"
     archive_results "$runs"
     if [ -n "${CACHES:-}" ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.

@@ -36,13 +36,6 @@ done
 for p in "${pids[@]}"; do wait "$p"; done
 wait "$dp3"
 stamp "dp3 done (exit $?)"
-# The pretrained encoders alone (PyTorch names, a few hundred KB each) come back with the results; the
-# checkpoints (tens of MB with the forward model and optimiser) stay on the machine.
-for ck in "$runs/$task"/pretrain-*/seed*/last.safetensors; do
-  [ -f "$ck" ] || continue
-  python3 -m afro export encoder "$ck" --out "$(dirname "$ck")/encoder.safetensors" >> "$runs/export.log" 2>&1 \
-    || stamp "the encoder export of $ck failed (export.log)"
-done
 # The report run covers DP3 and the methods whose policy finished: one that failed or was stopped
 # (`device-gpu.sh stop METHOD`) would otherwise start its pretraining again here.
 finished=()
