@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Commits-ready import of what a GPU protocol run returned (`device-gpu.sh protocol-wait`'s runs.tgz): each
-# task's small files (summaries, evaluations, metrics, probes, the pretrained encoder; no checkpoints) into docs/results/<task>/, the
+# task's small files (summaries, evaluations, metrics gzipped, probes, the pretrained encoder; no checkpoints) into docs/results/<task>/, the
 # run's logs into docs/results/<task>/logs/, then the report over all tasks (docs/results/report.md).
 #   scripts/gpu-results.sh FILES_AT/runs.tgz "H100, 2026-12-20"
 set -euo pipefail
@@ -27,6 +27,9 @@ for task in $found; do
   rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
   (cd "$tmp" && find "$task" \( -name summary.json -o -name probes.json -o -name eval.jsonl -o -name metrics.jsonl \
     -o -name config.toml -o -name encoder.safetensors \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)
+  # Training logs are filed gzipped (afro report reads metrics.jsonl.gz): every filed byte travels with each
+  # later GPU call, and a pretraining's per-step log is half a megabyte of text.
+  find "$docs/$task" -name metrics.jsonl -exec gzip -9nf {} +
   if [ "$task" = "$protocol_task" ]; then
     # The DDIM updates compared on the same policies (`SAMPLERS=N protocol-start`), where the run made them.
     if [ -d "$tmp/samplers-$task" ]; then cp -r "$tmp/samplers-$task" "$docs/$task/samplers"; fi

@@ -28,6 +28,7 @@ for task in "${tasks[@]}"; do
   rm -rf "${docs:?}/$task"
   (cd "$runs" && find "$task" -path '*/seed*' \( -name summary.json -o -name probes.json -o -name features.safetensors \
       -o -name eval.jsonl -o -name metrics.jsonl -o \( -type l -name pretrain \) \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)
+  find "$docs/$task" -name metrics.jsonl -exec gzip -9nf {} +  # filed gzipped, as gpu-results.sh does
   cp "$runs/run.toml" "$docs/$task/run.toml"
   echo "$(( $(date +%s) - start )) s on $(nproc) cores, $(date -u +%F)" > "$docs/$task/done"
   "$afro" report "$docs" --out "$docs" 2>&1 | grep -v "^Module \|^Warp\|^warning: JAX" | tail -3

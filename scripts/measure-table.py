@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """The table of scripts/measure-pretrain.sh's variants: python3 scripts/measure-table.py OUT [NAME ...].
 Per variant: spread and the three probe R² (minus the random inits' mean), and the last logged loss terms."""
+import gzip
 import json
 import pathlib
 import sys
@@ -15,8 +16,11 @@ for name in names:
     p = json.loads(probes.read_text())
     label, enc = p["encoders"][0]
     # A run directory (scripts/measure-pretrain.sh) or a copy of its two files (docs/pretrain-variants/).
-    metrics = sorted(out.glob(f"{name}/*/pretrain-afro/seed*/metrics.jsonl")) or sorted(out.glob(f"{name}/metrics.jsonl"))
-    last = json.loads(metrics[0].read_text().splitlines()[-1]) if metrics else {}
+    # Filed copies keep the log gzipped (metrics.jsonl.gz).
+    metrics = [m for pattern in (f"{name}/*/pretrain-afro/seed*/metrics.jsonl*", f"{name}/metrics.jsonl*")
+               for m in sorted(out.glob(pattern))]
+    text = lambda m: (gzip.decompress(m.read_bytes()).decode() if m.suffix == ".gz" else m.read_text())
+    last = json.loads(text(metrics[0]).splitlines()[-1]) if metrics else {}
     rows.append((name, enc, last))
     random = random or p["random"]
 

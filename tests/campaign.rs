@@ -171,7 +171,13 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
             afro_training::policy::read_evaluations(&task.join(method).join("seed0/policy/eval.jsonl")).unwrap();
         assert_eq!(evals.iter().map(|e| (e.epoch, e.episodes)).collect::<Vec<_>>(), vec![(1, 2), (2, 2)], "{method}");
     }
-    assert!(task.join("pretrain-afro/seed0/metrics.jsonl").is_file());
+    // Training logs are filed gzipped, and the report still draws their curves.
+    assert!(task.join("pretrain-afro/seed0/metrics.jsonl.gz").is_file());
+    assert!(
+        !task.join("afro/seed0/policy/metrics.jsonl").exists()
+            && task.join("afro/seed0/policy/metrics.jsonl.gz").is_file()
+    );
+    assert!(results.join("plots/loss_dial-turn.png").is_file(), "{}", logs());
     // The pretrained encoder comes back alone, in PyTorch names (AFRO's `VisEncoder`), its tensors the checkpoint's.
     let encoder = std::fs::read(task.join("pretrain-afro/seed0/encoder.safetensors")).unwrap();
     let header_len = u64::from_le_bytes(encoder[..8].try_into().unwrap()) as usize;
@@ -259,7 +265,8 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(text(&o).matches("started ").count(), 3, "{}", text(&o));
-    let mut c = device_gpu(&dir, &["protocol-wait", "900"]);
+    // The bound only matters if a run hangs: three runs compiling on a loaded 2-core CI machine took ~15 minutes.
+    let mut c = device_gpu(&dir, &["protocol-wait", "1800"]);
     c.env("RUNS", &runs);
     with_path(&mut c, &bin);
     let o = c.output().unwrap();

@@ -89,11 +89,12 @@ pub fn read_evals(path: &Path) -> Result<Vec<Eval>> {
     Ok(evals)
 }
 
+/// The log at `path`, or its filed gzip copy (`metrics.jsonl.gz`); `None` when neither exists.
 fn read_metrics_if_present(path: &Path) -> Result<Option<Vec<MetricRow>>> {
-    if !path.is_file() {
+    let Some(path) = jsonl::find(path) else {
         return Ok(None);
-    }
-    let rows = jsonl::read(path)?
+    };
+    let rows = jsonl::read(&path)?
         .iter()
         .enumerate()
         .map(|(i, line)| {

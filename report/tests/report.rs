@@ -132,3 +132,31 @@ fn a_run_without_evaluations_shows_dashes() {
     assert!(report.markdown.contains("| pointmae | — | — | — |"), "{}", report.markdown);
     assert!(report.csv.ends_with("dial-turn,Easy,pointmae,0,,,,0\n"));
 }
+
+/// Filed results keep their training logs gzipped (`metrics.jsonl.gz`, scripts/gpu-results.sh): a run loads the
+/// same curves from them as from the plain logs a run writes.
+#[test]
+fn gzipped_training_logs_load_as_the_plain_ones() {
+    use std::io::Write;
+    let tmp = tempfile::tempdir().unwrap();
+    let losses: Vec<f64> = (0..30).map(|i| 1.0 / (1.0 + i as f64)).collect();
+    let dir = write_run(
+        tmp.path(),
+        &RunSpec { pretrain_losses: Some(&losses), policy_losses: Some(&losses[..7]), ..Default::default() },
+    );
+    let plain = load_runs(&[tmp.path()]).unwrap().remove(0);
+    for log in ["pretrain/metrics.jsonl", "policy/metrics.jsonl"] {
+        let path = dir.join(log);
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        gz.write_all(&std::fs::read(&path).unwrap()).unwrap();
+        std::fs::write(path.with_extension("jsonl.gz"), gz.finish().unwrap()).unwrap();
+        std::fs::remove_file(&path).unwrap();
+    }
+    let filed = load_runs(&[tmp.path()]).unwrap().remove(0);
+    let pretrain = filed.pretrain.as_ref().expect("the gzipped pretraining log is read");
+    assert_eq!(pretrain.len(), 30);
+    assert_eq!(pretrain[29].values["loss"], 1.0 / 30.0);
+    assert_eq!(filed.pretrain, plain.pretrain);
+    assert_eq!(filed.policy.as_ref().map(Vec::len), Some(7));
+    assert_eq!(filed.policy, plain.policy);
+}

@@ -56,12 +56,15 @@ pub fn save(fig: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
     register_font();
     let png = PathBuf::from(format!("{}.png", stem.display()));
     let svg = PathBuf::from(format!("{}.svg", stem.display()));
+    let (width, height) = fig.size();
+    let mut pixels = vec![0u8; 3 * width as usize * height as usize];
     {
-        let root = BitMapBackend::new(&png, fig.size()).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         fig.draw(&root)?;
         root.present().map_err(err)?;
     }
+    write_png(&png, &pixels, width, height)?;
     {
         let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
@@ -71,7 +74,81 @@ pub fn save(fig: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(vec![png, svg])
 }
 
+/// RGB pixels as a PNG at zlib's best level with a filter chosen per row: about a third of the bytes of
+/// plotters' own PNG writer for the same pixels (plots are filed with every result, and travel with each GPU call).
+fn write_png(path: &Path, rgb: &[u8], width: u32, height: u32) -> anyhow::Result<()> {
+    let file = std::fs::File::create(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Best);
+    encoder.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
+    let mut writer = encoder.write_header().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    writer.write_image_data(rgb).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    writer.finish().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(())
+}
+
 /// A name safe in any file system: letters, digits, '-', '_' and '.', everything else '_'.
 pub fn file_name(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A line chart with text, the kind of picture the report draws.
+    struct Chart;
+
+    impl Figure for Chart {
+        fn size(&self) -> (u32, u32) {
+            (400, 250)
+        }
+
+        fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> anyhow::Result<()> {
+            let mut chart = ChartBuilder::on(root)
+                .caption("loss", (FAMILY, 18))
+                .x_label_area_size(30)
+                .y_label_area_size(40)
+                .build_cartesian_2d(0f64..10.0, 0f64..1.0)
+                .map_err(err)?;
+            chart.configure_mesh().draw().map_err(err)?;
+            let curve = (0..100).map(|i| (i as f64 / 10.0, 1.0 / (1.0 + i as f64 / 10.0)));
+            chart.draw_series(LineSeries::new(curve, &color(0))).map_err(err)?;
+            Ok(())
+        }
+    }
+
+    fn decode(path: &Path) -> (png::OutputInfo, Vec<u8>) {
+        let mut reader = png::Decoder::new(std::fs::File::open(path).unwrap()).read_info().unwrap();
+        let mut pixels = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut pixels).unwrap();
+        pixels.truncate(info.buffer_size());
+        (info, pixels)
+    }
+
+    #[test]
+    fn the_png_holds_the_pixels_plotters_writes_in_fewer_bytes() {
+        register_font();
+        let dir = tempfile::tempdir().unwrap();
+        let files = save(&Chart, &dir.path().join("chart")).unwrap();
+        assert_eq!(files, [dir.path().join("chart.png"), dir.path().join("chart.svg")]);
+        // plotters' own PNG writer, the reference for the pixels.
+        let theirs = dir.path().join("plotters.png");
+        {
+            let root = BitMapBackend::new(&theirs, Chart.size()).into_drawing_area();
+            root.fill(&WHITE).unwrap();
+            Chart.draw(&root).unwrap();
+            root.present().unwrap();
+        }
+        let (info, pixels) = decode(&files[0]);
+        let (their_info, their_pixels) = decode(&theirs);
+        assert_eq!((info.width, info.height, info.color_type), (400, 250, png::ColorType::Rgb));
+        assert_eq!((their_info.width, their_info.height), (400, 250));
+        assert!(pixels == their_pixels, "the same picture");
+        assert!(pixels.iter().any(|&v| v < 128), "something was drawn");
+        let size = |p: &Path| std::fs::metadata(p).unwrap().len();
+        assert!(size(&files[0]) < size(&theirs), "{} against plotters' {}", size(&files[0]), size(&theirs));
+    }
 }
