@@ -12,14 +12,14 @@ mkdir -p "$out"
 : > "$out/samplers.jsonl"
 for ck in "$@"; do
   for update in textbook diffusers_0_11; do
-    line=$("${afro[@]}" eval "$ck" --episodes "$episodes" --seed "$seed" --ddim-update "$update" 2>&1 | grep ' success ' | tail -1)
-    echo "$line"
-    rate=$(echo "$line" | sed -n 's/.* success \([0-9.]*\)% (\([0-9]*\)\/\([0-9]*\)).*/\1 \2 \3/p')
-    read -r pct n total <<< "$rate"
-    printf '{"checkpoint": "%s", "ddim_update": "%s", "success_rate": %s, "successes": %s, "episodes": %s, "seed": %s}\n' \
-      "$ck" "$update" "$(awk "BEGIN {print $pct / 100}")" "$n" "$total" "$seed" >> "$out/samplers.jsonl"
+    # `afro eval --json` writes the result as one object; samplers.jsonl takes it as one line.
+    rm -f "$out/eval.json"
+    "${afro[@]}" eval "$ck" --episodes "$episodes" --seed "$seed" --ddim-update "$update" --json "$out/eval.json" 2>&1 \
+      | grep ' success ' | tail -1
+    python3 -c 'import json, sys; print(json.dumps(json.load(open(sys.argv[1]))))' "$out/eval.json" >> "$out/samplers.jsonl"
   done
 done
+rm -f "$out/eval.json"
 python3 - "$out" <<'PY'
 import json, sys, pathlib
 out = pathlib.Path(sys.argv[1])

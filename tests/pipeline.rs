@@ -296,13 +296,33 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
     assert!(text(&o).contains("report:"), "{}", text(&o));
     // A checkpoint evaluates on its own, with the settings stored in it.
     let ck = out.join("dial-turn/dp3/seed3/policy/last.safetensors");
+    let json = dir.join("eval.json");
     let o = afro()
-        .args(["eval", ck.to_str().unwrap(), "--task", "dial-turn", "--episodes", "2", "--batch", "2"])
+        .args(["eval", ck.to_str().unwrap(), "--task", "dial-turn", "--episodes", "2", "--batch", "2", "--json"])
+        .arg(&json)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("success") && text(&o).contains("/2)"), "{}", text(&o));
     assert!(text(&o).contains("acting with DDIM update textbook"), "the trained-with sampler: {}", text(&o));
+    // --json: the same result as one object, its counts consistent with its per-episode record and the line.
+    let record: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let success: Vec<bool> = serde_json::from_value(record["success"].clone()).unwrap();
+    let first: Vec<i64> = serde_json::from_value(record["first_success"].clone()).unwrap();
+    let n = success.iter().filter(|s| **s).count();
+    assert_eq!((success.len(), first.len(), record["episodes"].as_u64()), (2, 2, Some(2)), "{record}");
+    assert_eq!(record["successes"].as_u64(), Some(n as u64), "{record}");
+    assert_eq!(record["success_rate"].as_f64(), Some(n as f64 / 2.0), "{record}");
+    assert!(success.iter().zip(&first).all(|(s, f)| *s == (*f >= 0)), "{record}");
+    assert!(text(&o).contains(&format!("({n}/2)")), "{}", text(&o));
+    assert_eq!((record["task"].as_str(), record["ddim_update"].as_str()), (Some("dial-turn"), Some("textbook")));
+    assert_eq!(record["seed"].as_u64(), Some(1_000_000), "the run's default policy.eval_seed: {record}");
+    // A file that cannot be written is named.
+    let o = afro()
+        .args(["eval", ck.to_str().unwrap(), "--episodes", "1", "--batch", "1", "--json", "/nonexistent/dir/e.json"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && text(&o).contains("--json /nonexistent/dir/e.json"), "{}", text(&o));
     // The same parameters act with the other DDIM update when asked; an unknown one is refused with the choices.
     let eval = |update: &str| {
         afro()

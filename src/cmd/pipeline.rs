@@ -162,6 +162,10 @@ pub struct EvalArgs {
     /// so the same parameters compare the two samplers on the same episodes.
     #[arg(long, value_parser = parse_ddim_update)]
     pub ddim_update: Option<afro_models::diffusion::DdimUpdate>,
+    /// Also write the result to FILE as one JSON object (checkpoint, task, DDIM update, seed, episodes,
+    /// successes, success_rate, seconds, and per episode its success and the first step it held), for scripts.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
 }
 
 fn parse_ddim_update(s: &str) -> Result<afro_models::diffusion::DdimUpdate, String> {
@@ -188,16 +192,34 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             devices: a.devices,
             ddim_update: a.ddim_update,
         };
-        let (task, update, r) = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
-        let n = r.success.iter().filter(|s| **s).count();
+        let e = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
+        let r = &e.result;
+        let seconds = t0.elapsed().as_secs_f64();
         println!(
-            "{}: {task} success {:.1}% ({n}/{}) in {:.0} s, acting with DDIM update {}",
+            "{}: {} success {:.1}% ({}/{}) in {seconds:.0} s, acting with DDIM update {}",
             a.checkpoint.display(),
-            100.0 * n as f64 / r.success.len() as f64,
-            r.success.len(),
-            t0.elapsed().as_secs_f64(),
-            update.name()
+            e.task,
+            100.0 * r.success_rate(),
+            r.successes(),
+            r.episodes(),
+            e.ddim_update.name()
         );
+        if let Some(path) = &a.json {
+            let record = serde_json::json!({
+                "checkpoint": a.checkpoint,
+                "task": e.task,
+                "ddim_update": e.ddim_update.name(),
+                "seed": e.seed,
+                "episodes": r.episodes(),
+                "successes": r.successes(),
+                "success_rate": r.success_rate(),
+                "seconds": seconds,
+                "success": r.success,
+                "first_success": r.first_success,
+            });
+            afro_data::write_atomic(path, format!("{record:#}\n").as_bytes())
+                .with_context(|| format!("--json {}", path.display()))?;
+        }
         Ok(())
     })
 }

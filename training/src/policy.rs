@@ -459,11 +459,7 @@ pub struct EvalRequest {
 /// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
 /// asked otherwise, the task, episodes and DDIM update come from the checkpoint itself. Returns the task, the DDIM
 /// update it acted with and the result.
-pub fn evaluate_checkpoint(
-    py: Python<'_>,
-    path: &Path,
-    request: &EvalRequest,
-) -> anyhow::Result<(String, afro_models::diffusion::DdimUpdate, afro_envs::evaluate::EvalResult)> {
+pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -> anyhow::Result<CheckpointEval> {
     let describe = afro_lowering::error::py_error(py);
     let ck = Checkpoint::load(path)?;
     if ck.meta.kind != "policy" {
@@ -531,5 +527,14 @@ pub fn evaluate_checkpoint(
         .evaluator
         .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
         .map_err(describe)?;
-    Ok((task.to_string(), model.sampler.ddim_update, result))
+    Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, seed, result })
+}
+
+/// What [`evaluate_checkpoint`] ran and what came of it, with the defaults it resolved from the checkpoint.
+pub struct CheckpointEval {
+    pub task: String,
+    pub ddim_update: afro_models::diffusion::DdimUpdate,
+    /// The seed of the evaluation episodes (the request's, else the run's `policy.eval_seed`).
+    pub seed: u64,
+    pub result: afro_envs::evaluate::EvalResult,
 }
