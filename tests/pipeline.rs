@@ -395,13 +395,70 @@ fn an_adroit_task_without_demos_needs_its_expert() {
 
 #[test]
 fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
+    let plain = policy_killed_then_resumed("policy", "", true);
+    // With the moving average: `last.safetensors` holds it under the policy's names and the optimised
+    // parameters under `online.`; both resume bit for bit.
+    let ema = "[policy.ema]\nenabled = true\n";
+    let averaged = policy_killed_then_resumed("policy-ema", ema, true);
+    // The average changes what is evaluated and saved, never what is trained: the optimised parameters are
+    // those of the run without it, bit for bit.
+    let (policy, online) = afro_training::policy_ema::split_online(&averaged.params);
+    assert_eq!(online, plain.params);
+    assert_eq!(policy.keys().collect::<Vec<_>>(), plain.params.keys().collect::<Vec<_>>());
+    // A few steps an epoch, decays 0, 0, 1 - 2^-0.75, 1 - 3^-0.75, ...: the average lags the parameters.
+    let moved = policy.iter().filter(|(name, t)| **t != online[*name]).count();
+    assert!(moved > policy.len() / 2, "only {moved} of {} tensors differ from the optimised ones", policy.len());
+    // A decay held at 0 (the averaging starts after the last step) leaves the average on the parameters.
+    let late = policy_killed_then_resumed("policy-ema-late", &format!("{ema}update_after_step = 100\n"), false);
+    let (policy, online) = afro_training::policy_ema::split_online(&late.params);
+    assert_eq!(online, plain.params);
+    assert_eq!(policy, plain.params);
+
+    // `afro eval --online` acts with the optimised parameters of such a run and says which acted (through
+    // `PAIR=ema compare-samplers.sh`, which evaluates both on the same episodes); a checkpoint with one set of
+    // parameters refuses it.
+    let dir = scratch("policy-ema-eval");
+    std::fs::create_dir_all(&dir).unwrap();
+    let (with_ema, without) = (dir.join("ema.safetensors"), dir.join("plain.safetensors"));
+    averaged.save(&with_ema).unwrap();
+    plain.save(&without).unwrap();
+    let o = std::process::Command::new("scripts/compare-samplers.sh")
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg(dir.join("paired"))
+        .arg(&with_ema)
+        .env("PAIR", "ema")
+        .env("EPISODES", "2")
+        .env("AFRO", env!("CARGO_BIN_EXE_afro"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let records: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("paired/average.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let acted: Vec<_> = records.iter().map(|r| (r["parameters"].as_str(), r["episodes"].as_u64())).collect();
+    assert_eq!(acted, [(Some("averaged"), Some(2)), (Some("online"), Some(2))]);
+    let table = std::fs::read_to_string(dir.join("paired/average.md")).unwrap();
+    assert!(table.contains("| averaged | online |") && table.contains("ema.safetensors` | 2 |"), "{table}");
+    let o = afro().args(["eval", without.to_str().unwrap(), "--online"]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--online needs") && text(&o).contains("plain.safetensors"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// Trains a small policy for 3 epochs uninterrupted and (with `resume`) again killed after a checkpoint and
+/// resumed, checks the two agree (state and evaluations), and returns the uninterrupted run's `last.safetensors`.
+fn policy_killed_then_resumed(name: &str, extra: &str, resume: bool) -> Checkpoint {
     let epochs = 3;
-    let policy = "[method.small]\npretrain = \"none\"\nencoder = \"scratch\"\n[policy]\nepochs = 3\nbatch = 8\n\
-                  eval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\nlog_every = 1\n\
-                  [policy.model.unet]\ndown_dims = [16, 32]\n";
+    let policy = format!(
+        "[method.small]\npretrain = \"none\"\nencoder = \"scratch\"\n[policy]\nepochs = 3\nbatch = 8\n\
+         eval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 8\nlog_every = 1\n\
+         [policy.model.unet]\ndown_dims = [16, 32]\n{extra}"
+    );
     let dir_of = |d: &Path| d.join("out/dial-turn/small/seed3/policy");
-    let whole = scratch("policy-whole");
-    let cfg = write_config(&whole, 1, policy);
+    let whole = scratch(&format!("{name}-whole"));
+    let cfg = write_config(&whole, 1, &policy);
     let args = |c: &Path| {
         vec!["train-policy".to_string(), c.display().to_string(), "--method".into(), "small".into(), "--quiet".into()]
     };
@@ -409,9 +466,13 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     assert!(o.status.success(), "{}", text(&o));
     let reference = Checkpoint::load(&dir_of(&whole).join("last.safetensors")).unwrap();
     assert_eq!((reference.meta.epoch, reference.meta.extra["done"].as_str()), (epochs, "true"));
+    if !resume {
+        let _ = std::fs::remove_dir_all(whole);
+        return reference;
+    }
 
-    let killed = scratch("policy-killed");
-    let cfg = write_config(&killed, 1, policy);
+    let killed = scratch(&format!("{name}-killed"));
+    let cfg = write_config(&killed, 1, &policy);
     let a = args(&cfg);
     let a: Vec<&str> = a.iter().map(String::as_str).collect();
     kill_after_checkpoint(&a, &dir_of(&killed).join("last.safetensors"), epochs);
@@ -433,6 +494,7 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     for d in [whole, killed] {
         let _ = std::fs::remove_dir_all(d);
     }
+    reference
 }
 
 #[test]

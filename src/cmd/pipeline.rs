@@ -162,7 +162,11 @@ pub struct EvalArgs {
     /// so the same parameters compare the two samplers on the same episodes.
     #[arg(long, value_parser = parse_ddim_update)]
     pub ddim_update: Option<afro_models::diffusion::DdimUpdate>,
-    /// Also write the result to FILE as one JSON object (checkpoint, task, DDIM update, seed, episodes,
+    /// Act with the optimised parameters that a run with `policy.ema` keeps beside their average in
+    /// `last.safetensors` (the average is what it evaluates): the two on the same episodes.
+    #[arg(long)]
+    pub online: bool,
+    /// Also write the result to FILE as one JSON object (checkpoint, task, DDIM update, parameters, seed, episodes,
     /// successes, success_rate, seconds, and per episode its success and the first step it held), for scripts.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -191,24 +195,27 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             seed: a.seed,
             devices: a.devices,
             ddim_update: a.ddim_update,
+            online: a.online,
         };
         let e = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let r = &e.result;
         let seconds = t0.elapsed().as_secs_f64();
         println!(
-            "{}: {} success {:.1}% ({}/{}) in {seconds:.0} s, acting with DDIM update {}",
+            "{}: {} success {:.1}% ({}/{}) in {seconds:.0} s, acting with DDIM update {} and the {} parameters",
             a.checkpoint.display(),
             e.task,
             100.0 * r.success_rate(),
             r.successes(),
             r.episodes(),
-            e.ddim_update.name()
+            e.ddim_update.name(),
+            e.parameters
         );
         if let Some(path) = &a.json {
             let record = serde_json::json!({
                 "checkpoint": a.checkpoint,
                 "task": e.task,
                 "ddim_update": e.ddim_update.name(),
+                "parameters": e.parameters,
                 "seed": e.seed,
                 "episodes": r.episodes(),
                 "successes": r.successes(),

@@ -2,6 +2,7 @@
 //! with `-s key.path=value` overrides and a sweep over tasks x methods x seeds. Every table rejects unknown
 //! keys, so a misspelt key fails with its name.
 
+use crate::policy_ema::PolicyEma;
 use afro_models::afro::AfroConfig;
 use afro_models::dynamo::DynamoConfig;
 use afro_models::encoder::EncoderConfig;
@@ -229,6 +230,10 @@ pub struct PolicyStageConfig {
     /// Points per cloud the evaluation renders (default: the demos' `points`). The reference trains on 1024 and
     /// evaluates on 512; the encoder max-pools over points, so one policy takes either.
     pub eval_points: Option<usize>,
+    /// The parameters' moving average, evaluated and saved in their place (off: the AFRO protocol; DP3's own
+    /// protocol has it). Left out of the run identity while off.
+    #[serde(skip_serializing_if = "PolicyEma::is_off")]
+    pub ema: PolicyEma,
     /// The policy network; its `encoder` and `encoder_mode` come from the method and the pretraining config.
     pub model: PolicyConfig,
 }
@@ -250,6 +255,7 @@ impl Default for PolicyStageConfig {
             success_steps: afro_envs::evaluate::SuccessSteps::Any,
             eval_max_steps: None,
             eval_points: None,
+            ema: PolicyEma::default(),
             model: PolicyConfig::default(),
         }
     }
@@ -366,6 +372,7 @@ impl RunConfig {
         if self.policy.eval_max_steps == Some(0) {
             bail!("policy.eval_max_steps must be at least 1 (leave it out for the task's cap)");
         }
+        self.policy.ema.validate()?;
         if self.policy.eval_points == Some(0) {
             bail!("policy.eval_points must be at least 1 (leave it out for the demos' point count)");
         }
@@ -662,6 +669,24 @@ mod tests {
         // The rest is the paper protocol's.
         assert_eq!((r.tasks.clone(), r.demos.episodes, r.pretrain.epochs), (paper.tasks, 25, paper.pretrain.epochs));
         assert_eq!((r.policy.epochs, r.policy.eval_episodes), (paper.policy.epochs, paper.policy.eval_episodes));
+    }
+
+    #[test]
+    fn the_policy_average_is_off_unless_asked_and_checked_when_on() {
+        let off = RunConfig::parse("", &[]).unwrap();
+        assert!(!off.policy.ema.enabled);
+        // Off, it is not part of the policy's identity, so runs from before it existed still resume.
+        assert!(!toml::to_string(&off.policy).unwrap().contains("ema"));
+        let on = RunConfig::parse("", &["policy.ema.enabled=true".into(), "policy.ema.power=0.5".into()]).unwrap();
+        assert!(on.policy.ema.enabled && on.policy.ema.power == 0.5 && on.policy.ema.max == 0.9999);
+        assert!(toml::to_string(&on.policy).unwrap().contains("[ema]"));
+        let e = format!(
+            "{:#}",
+            RunConfig::parse("", &["policy.ema.enabled=true".into(), "policy.ema.max=1.0".into()]).unwrap_err()
+        );
+        assert!(e.contains("policy.ema") && e.contains("max = 1"), "{e}");
+        let e = format!("{:#}", RunConfig::parse("", &["policy.ema.decay=0.99".into()]).unwrap_err());
+        assert!(e.contains("decay"), "{e}");
     }
 
     #[test]

@@ -1,12 +1,14 @@
 //! Policy training on a frozen, fine-tuned or from-scratch encoder, with a batched closed-loop MJX evaluation
 //! every `eval_every` epochs (fixed episode seeds, DDIM inside the jitted rollout). Checkpoints follow the
 //! evaluations: `last.safetensors` (parameters, optimiser state, step) and `best.safetensors` (highest success).
+//! With `policy.ema` the parameters' moving average is what is evaluated and saved (see [`policy_ema`]).
 
 use crate::checkpoint::{self, Checkpoint};
 use crate::config::{Compute, MethodConfig, PolicyStageConfig, Pretraining, RunConfig};
 use crate::dataset::Demos;
 use crate::metrics::MetricsLog;
 use crate::normalize::{Limits, Normalizer};
+use crate::policy_ema;
 use crate::stage::{self, Start};
 use crate::windows::{PolicyBatch, PolicyBatchShapes, PolicySampler};
 use afro_dsl::ParamGroup;
@@ -198,10 +200,22 @@ pub fn run(
         Acting::get(py, &settings, &pc).with_context(|| format!("building the evaluation environments of `{task}`"))?;
     let norms = norm_dict(py, &norm)?;
 
-    let (params, opt_state, step, first_epoch, seconds_before) = match &start {
+    // With the moving average, a resumed `last.safetensors` holds it under the policy's names and the optimised
+    // parameters under `online.`.
+    let (params, opt_state, average, step, first_epoch, seconds_before) = match &start {
         Start::Resume(ck) => {
-            let (params, state) = stage::restore(py, &train, ck).map_err(describe)?;
-            (params, state, ck.meta.step, ck.meta.epoch, seconds_of(&start))
+            let (policy, online) = policy_ema::split_online(&ck.params);
+            let (params, state, average) = if p.ema.enabled {
+                if online.is_empty() {
+                    bail!("{}: policy.ema is on but the checkpoint holds no `online.*` parameters", dir.display());
+                }
+                let (params, state) = stage::restore_parts(py, &train, &online, &ck.opt_state).map_err(describe)?;
+                (params, state, Some(checkpoint::params_to_py(py, &policy).map_err(describe)?.into_any()))
+            } else {
+                let (params, state) = stage::restore(py, &train, ck).map_err(describe)?;
+                (params, state, None)
+            };
+            (params, state, average, ck.meta.step, ck.meta.epoch, seconds_of(&start))
         }
         _ => {
             let params = init.init(py, seed).map_err(describe)?;
@@ -210,12 +224,18 @@ pub fn run(
             }
             let params = params.into_any();
             let state = train.init_state(py, &params).map_err(describe)?;
-            (params, state, 0, 0, 0.0)
+            (params, state, None, 0, 0, 0.0)
         }
     };
     // Placed once: every step then returns them replicated (TrainStep::distribute).
     let params = parallel.replicate(params).map_err(describe)?;
     let opt_state = parallel.replicate(opt_state).map_err(describe)?;
+    let average = match (p.ema.enabled, average) {
+        (false, _) => None,
+        (true, Some(a)) => Some(parallel.replicate(a).map_err(describe)?),
+        (true, None) => Some(params.clone()),
+    };
+    let average = average.map(|a| policy_ema::Average::new(&p.ema, &a, step)).transpose().map_err(describe)?;
     let resumed = matches!(start, Start::Resume(_));
     let mut log = MetricsLog::open(&dir.join("metrics.jsonl"), "step", resumed.then_some(step))?;
     let eval_log = MetricsLog::open(&eval_path, "epoch", resumed.then_some(first_epoch))?;
@@ -236,6 +256,7 @@ pub fn run(
         eval_log,
         evaluations,
         best,
+        average,
         checkpoints: stage::StageCheckpoints::new(
             "policy",
             dir,
@@ -274,6 +295,8 @@ struct PolicyHooks<'a, 'py> {
     eval_log: MetricsLog,
     evaluations: Vec<Evaluation>,
     best: f64,
+    /// The parameters' moving average (`policy.ema`): evaluated and saved in place of the optimised ones.
+    average: Option<policy_ema::Average<'py>>,
     checkpoints: stage::StageCheckpoints<'a>,
 }
 
@@ -294,12 +317,20 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
         Ok(inputs)
     }
 
+    fn after_step(&mut self, params: Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        if let Some(a) = &mut self.average {
+            a.step(&params)?;
+        }
+        Ok(params)
+    }
+
     fn end_epoch(&mut self, end: stage::EpochEnd<'_, 'py>) -> anyhow::Result<()> {
         let (p, done) = (self.stage, end.done);
         if done % p.eval_every != 0 && done != p.epochs {
             return Ok(());
         }
         let py = self.py;
+        let policy = self.average.as_ref().map_or(end.params, |a| &a.params);
         end.bar.set_message(format!("evaluating {} episodes", p.eval_episodes));
         let eval_seed = if p.eval_fresh { p.eval_seed + done } else { p.eval_seed };
         let t0 = Instant::now();
@@ -307,7 +338,7 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
         let result = self
             .acting
             .evaluator
-            .evaluate(py, act.as_any(), end.params, self.norms.as_any(), eval_seed, p.eval_episodes)
+            .evaluate(py, act.as_any(), policy, self.norms.as_any(), eval_seed, p.eval_episodes)
             .map_err(afro_lowering::error::py_error(py))
             .context("policy evaluation")?;
         let e = Evaluation {
@@ -330,7 +361,7 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
         if e.success_rate > self.best {
             self.best = e.success_rate;
             let extra = vec![("success_rate", self.best.to_string())];
-            self.checkpoints.save("best.safetensors", (end.step, done), extra, end.params, None)?;
+            self.checkpoints.save("best.safetensors", (end.step, done), extra, policy, None)?;
         }
         self.evaluations.push(e);
         let extra = vec![
@@ -338,7 +369,11 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
             ("best_success", self.best.to_string()),
             ("done", (done == p.epochs).to_string()),
         ];
-        self.checkpoints.save("last.safetensors", (end.step, done), extra, end.params, Some(end.opt_state))?;
+        let params = match &self.average {
+            Some(a) => policy_ema::with_online(&a.params, end.params)?.into_any(),
+            None => end.params.clone(),
+        };
+        self.checkpoints.save("last.safetensors", (end.step, done), extra, &params, Some(end.opt_state))?;
         Ok(())
     }
 }
@@ -454,6 +489,9 @@ pub struct EvalRequest {
     /// The DDIM update to act with in place of the one trained with (acting only: the parameters do not
     /// depend on it), so one checkpoint compares samplers on the same episodes.
     pub ddim_update: Option<afro_models::diffusion::DdimUpdate>,
+    /// Act with the optimised parameters a `policy.ema` run keeps in `last.safetensors` instead of their
+    /// average.
+    pub online: bool,
 }
 
 /// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
@@ -507,7 +545,18 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer)
         .with_context(|| format!("{}: the stored normaliser", path.display()))?;
     let opts = compute.options();
-    let params = checkpoint::params_to_py(py, &ck.params).map_err(describe)?;
+    // A run with the moving average keeps its optimised parameters beside it; the policy is the average.
+    let (policy, online) = policy_ema::split_online(&ck.params);
+    let (params, parameters) = match (request.online, online.is_empty()) {
+        (false, _) => (policy, if stage.ema.enabled { "averaged" } else { "trained" }),
+        (true, false) => (online, "online"),
+        (true, true) => bail!(
+            "{}: --online needs the `last.safetensors` of a run with policy.ema on (it keeps the optimised \
+             parameters beside their average); this checkpoint holds one set",
+            path.display()
+        ),
+    };
+    let params = checkpoint::params_to_py(py, &params).map_err(describe)?;
     let parallel = afro_lowering::Parallel::new(py, request.devices.unwrap_or(1))
         .map_err(|e| anyhow::anyhow!("--devices: {e}"))?;
     let settings = ActSettings {
@@ -527,13 +576,16 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         .evaluator
         .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
         .map_err(describe)?;
-    Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, seed, result })
+    Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, parameters, seed, result })
 }
 
 /// What [`evaluate_checkpoint`] ran and what came of it, with the defaults it resolved from the checkpoint.
 pub struct CheckpointEval {
     pub task: String,
     pub ddim_update: afro_models::diffusion::DdimUpdate,
+    /// Which parameters acted: `trained` (a run without `policy.ema`), `averaged` (with it, the default) or
+    /// `online` (its optimised ones, `--online`).
+    pub parameters: &'static str,
     /// The seed of the evaluation episodes (the request's, else the run's `policy.eval_seed`).
     pub seed: u64,
     pub result: afro_envs::evaluate::EvalResult,

@@ -212,9 +212,19 @@ pub fn restore<'py>(
     train: &afro_lowering::TrainStep,
     ck: &Checkpoint,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let params = checkpoint::params_to_py(py, &ck.params)?.into_any();
+    restore_parts(py, train, &ck.params, &ck.opt_state)
+}
+
+/// [`restore`] from parameters and optimiser leaves taken out of a checkpoint.
+pub fn restore_parts<'py>(
+    py: Python<'py>,
+    train: &afro_lowering::TrainStep,
+    params: &std::collections::BTreeMap<String, checkpoint::HostTensor>,
+    opt_state: &[checkpoint::HostTensor],
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let params = checkpoint::params_to_py(py, params)?.into_any();
     let like = train.init_state(py, &params)?;
-    let state = checkpoint::leaves_to_py(&like, &ck.opt_state)?;
+    let state = checkpoint::leaves_to_py(&like, opt_state)?;
     Ok((params, state))
 }
 
