@@ -402,7 +402,7 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     let averaged = policy_killed_then_resumed("policy-ema", ema, true);
     // The average changes what is evaluated and saved, never what is trained: the optimised parameters are
     // those of the run without it, bit for bit.
-    let (policy, online) = afro_training::policy_ema::split_online(&averaged.params);
+    let (policy, online) = afro_training::policy_ema::split_online(averaged.params.clone());
     assert_eq!(online, plain.params);
     assert_eq!(policy.keys().collect::<Vec<_>>(), plain.params.keys().collect::<Vec<_>>());
     // A few steps an epoch, decays 0, 0, 1 - 2^-0.75, 1 - 3^-0.75, ...: the average lags the parameters.
@@ -410,7 +410,7 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     assert!(moved > policy.len() / 2, "only {moved} of {} tensors differ from the optimised ones", policy.len());
     // A decay held at 0 (the averaging starts after the last step) leaves the average on the parameters.
     let late = policy_killed_then_resumed("policy-ema-late", &format!("{ema}update_after_step = 100\n"), false);
-    let (policy, online) = afro_training::policy_ema::split_online(&late.params);
+    let (policy, online) = afro_training::policy_ema::split_online(late.params);
     assert_eq!(online, plain.params);
     assert_eq!(policy, plain.params);
 

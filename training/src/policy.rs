@@ -204,8 +204,8 @@ pub fn run(
     // parameters under `online.`.
     let (params, opt_state, average, step, first_epoch, seconds_before) = match &start {
         Start::Resume(ck) => {
-            let (policy, online) = policy_ema::split_online(&ck.params);
             let (params, state, average) = if p.ema.enabled {
+                let (policy, online) = policy_ema::split_online(ck.params.clone());
                 if online.is_empty() {
                     bail!("{}: policy.ema is on but the checkpoint holds no `online.*` parameters", dir.display());
                 }
@@ -230,12 +230,13 @@ pub fn run(
     // Placed once: every step then returns them replicated (TrainStep::distribute).
     let params = parallel.replicate(params).map_err(describe)?;
     let opt_state = parallel.replicate(opt_state).map_err(describe)?;
-    let average = match (p.ema.enabled, average) {
-        (false, _) => None,
-        (true, Some(a)) => Some(parallel.replicate(a).map_err(describe)?),
-        (true, None) => Some(params.clone()),
+    // The average from the checkpoint, or a fresh one at the parameters.
+    let average = match average {
+        Some(a) => Some(parallel.replicate(a).map_err(describe)?),
+        None if p.ema.enabled => Some(policy_ema::copy_tree(&params).map_err(describe)?),
+        None => None,
     };
-    let average = average.map(|a| policy_ema::Average::new(&p.ema, &a, step)).transpose().map_err(describe)?;
+    let average = average.map(|a| policy_ema::Average::new(&p.ema, a, step)).transpose().map_err(describe)?;
     let resumed = matches!(start, Start::Resume(_));
     let mut log = MetricsLog::open(&dir.join("metrics.jsonl"), "step", resumed.then_some(step))?;
     let eval_log = MetricsLog::open(&eval_path, "epoch", resumed.then_some(first_epoch))?;
@@ -546,7 +547,7 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         .with_context(|| format!("{}: the stored normaliser", path.display()))?;
     let opts = compute.options();
     // A run with the moving average keeps its optimised parameters beside it; the policy is the average.
-    let (policy, online) = policy_ema::split_online(&ck.params);
+    let (policy, online) = policy_ema::split_online(ck.params);
     let (params, parameters) = match (request.online, online.is_empty()) {
         (false, _) => (policy, if stage.ema.enabled { "averaged" } else { "trained" }),
         (true, false) => (online, "online"),

@@ -78,12 +78,11 @@ pub struct Average<'py> {
 }
 
 impl<'py> Average<'py> {
-    /// Starts from `params` as they are after `step` steps (a copy: the update donates its average).
-    pub fn new(schedule: &PolicyEma, params: &Bound<'py, PyAny>, step: u64) -> PyResult<Self> {
-        let py = params.py();
-        let copy = py.import("jax.numpy")?.getattr("copy")?;
-        let params = py.import("jax.tree_util")?.call_method1("tree_map", (copy, params))?;
-        Ok(Average { update: afro_lowering::ema_update(py)?.into_bound(py), params, schedule: schedule.clone(), step })
+    /// Goes on from the average `params` after `step` steps; it owns their buffers (the update donates them):
+    /// a fresh start passes [`copy_tree`] of the parameters.
+    pub fn new(schedule: &PolicyEma, params: Bound<'py, PyAny>, step: u64) -> PyResult<Self> {
+        let update = afro_lowering::ema_update(params.py())?.into_bound(params.py());
+        Ok(Average { update, params, schedule: schedule.clone(), step })
     }
 
     /// After each optimiser step, with the parameters it returned.
@@ -104,18 +103,27 @@ pub fn with_online<'py>(average: &Bound<'py, PyAny>, online: &Bound<'py, PyAny>)
     Ok(out)
 }
 
-/// A checkpoint's parameters split into (the policy's, the optimised ones under [`ONLINE`] without it).
+/// A checkpoint's parameters split into (the policy's, the optimised ones under [`ONLINE`] without it), moved
+/// rather than copied (a policy's tensors are up to a gigabyte).
 pub fn split_online(
-    params: &BTreeMap<String, HostTensor>,
+    params: BTreeMap<String, HostTensor>,
 ) -> (BTreeMap<String, HostTensor>, BTreeMap<String, HostTensor>) {
     let (mut policy, mut online) = (BTreeMap::new(), BTreeMap::new());
     for (k, t) in params {
         match k.strip_prefix(ONLINE) {
-            Some(name) => online.insert(name.to_string(), t.clone()),
-            None => policy.insert(k.clone(), t.clone()),
+            Some(name) => online.insert(name.to_string(), t),
+            None => policy.insert(k, t),
         };
     }
     (policy, online)
+}
+
+/// A fresh average: a copy of `params` on their devices (the update donates its average, so it must not be
+/// the parameters' own buffers).
+pub fn copy_tree<'py>(params: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    let py = params.py();
+    let copy = py.import("jax.numpy")?.getattr("copy")?;
+    py.import("jax.tree_util")?.call_method1("tree_map", (copy, params))
 }
 
 #[cfg(test)]
@@ -162,7 +170,7 @@ mod tests {
             ("online.unet.b".to_string(), t(4.0)),
         ]
         .into();
-        let (policy, online) = split_online(&params);
+        let (policy, online) = split_online(params);
         assert_eq!(policy.keys().collect::<Vec<_>>(), ["encoder.w", "unet.b"]);
         assert_eq!(online.keys().collect::<Vec<_>>(), ["encoder.w", "unet.b"]);
         assert_eq!(online["unet.b"], t(4.0));
