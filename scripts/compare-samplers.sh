@@ -38,7 +38,7 @@ for r in rows:
     by.setdefault(r["checkpoint"], {})[r[key]] = r
 lines = [f"| checkpoint | episodes | {first} | {second} | difference |", "|---|---|---|---|---|"]
 for ck, u in by.items():
-    name = "/".join(pathlib.Path(ck).parts[-5:])  # TASK/METHOD/seedN/policy/FILE, wherever the runs are
+    name = "/".join(pathlib.Path(ck).parts[-6:])  # RUN/TASK/METHOD/seedN/policy/FILE: a variant names its RUN
     a, b = u.get(first), u.get(second)
     if a and b:
         lines.append(f"| `{name}` | {a['episodes']} | {100 * a['success_rate']:.0f} | {100 * b['success_rate']:.0f} | "

@@ -289,6 +289,27 @@ PY
         --quiet -s "tasks=[\"$task\"]" -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}"
       echo "started $name (pid $!): ${sets[*]}"
     done < "$3"
+    # PAIR=ema|ddim: once these variants end, a paired comparison on each one's last policy checkpoint
+    # (scripts/compare-samplers.sh, EPISODES each, into $RUNS/average.md or samplers.md), so a single held machine
+    # gives both the runs and their comparison; protocol-wait waits for it too.
+    if [ -n "${PAIR:-}" ]; then
+      PAIR=$PAIR detached "$runs/pair.log" bash "$0" pair-after "$runs" "$runs/variants.txt"
+      echo "started the $PAIR comparison after them (pid $!)"
+    fi
+    ;;
+  pair-after)
+    # pair-after RUNS FILE (variants-start's PAIR): waits for the variants of FILE under RUNS, then compares. With
+    # PAIR=ema only the variants that switch the average on have two sets of parameters to compare.
+    runs=$2
+    while pgrep -f "[a]fro run .*out=\"$runs/" > /dev/null; do sleep 5; done
+    cks=()
+    while read -r name args; do
+      [ -n "$name" ] && [ "${name#\#}" = "$name" ] || continue
+      [ "$PAIR" = ema ] && [[ $args != *policy.ema.enabled=true* ]] && continue
+      for ck in "$runs/$name"/*/*/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
+    done < "$3"
+    [ ${#cks[@]} -gt 0 ] || { echo "no policy checkpoint to compare under $runs"; exit 1; }
+    AFRO="python3 -m afro" EPISODES=${EPISODES:-200} scripts/compare-samplers.sh "$runs" "${cks[@]}"
     ;;
   stop)
     # stop METHOD...: ends the named methods' pretraining or policy processes (e.g. one that cannot finish in the
@@ -303,7 +324,7 @@ PY
     # Waits up to $2 seconds (or until the protocol is done), then returns its logs and result files.
     runs=${RUNS:-$PWD/.device-runs}
     end=$(( $(date +%s) + ${2:-500} ))
-    while [ "$(date +%s)" -lt "$end" ] && pgrep -f '[d]evice-protocol.sh|[a]fro run' > /dev/null; do sleep 5; done
+    while [ "$(date +%s)" -lt "$end" ] && pgrep -f '[d]evice-protocol.sh|[a]fro run|[p]air-after' > /dev/null; do sleep 5; done
     pgrep -fa "afro " | cut -c1-160 || echo "no afro process left"
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
     for log in "$runs"/*.log; do
@@ -394,7 +415,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|variants-start TASK FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

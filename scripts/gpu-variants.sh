@@ -21,6 +21,10 @@ for n in $names; do
   tar -C "$tmp/$n" -czf "$tmp/$n.tgz" .
   DOCS="$docs/$n" scripts/gpu-results.sh "$tmp/$n.tgz" "$machine" | sed "s/^/$n: /"
 done
+# variants-start's PAIR comparison (compare-samplers.sh's table and records), when it ran.
+for f in average.md average.jsonl samplers.md samplers.jsonl pair.log; do
+  if [ -f "$tmp/$f" ]; then cp "$tmp/$f" "$docs/$f"; fi
+done
 # The scores are each variant's report's (report.csv, written by gpu-results.sh's `afro report`): one row per run.
 python3 - "$docs" $names <<'PY'
 import csv, pathlib, sys

@@ -254,17 +254,19 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
     let variants = dir.join("variants.txt");
     std::fs::write(
         &variants,
-        "# a comment line\nbase\nddim011 -s policy.model.sampler.ddim_update='\"diffusers_0_11\"'\n\
+        "# a comment line\nbase -s policy.ema.enabled=true\nddim011 -s policy.model.sampler.ddim_update='\"diffusers_0_11\"'\n\
          frozen -s 'methods=[\"random-frozen\"]'\n",
     )
     .unwrap();
     let runs = dir.join("runs");
     let mut c = device_gpu(&dir, &["variants-start", "dial-turn", variants.to_str().unwrap()]);
-    c.env("RUNS", &runs).env("CONFIG", &config);
+    // PAIR=ema: once the runs end, the average against the optimised parameters of the one variant with both.
+    c.env("RUNS", &runs).env("CONFIG", &config).env("PAIR", "ema").env("EPISODES", "2");
     with_path(&mut c, &bin);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
-    assert_eq!(text(&o).matches("started ").count(), 3, "{}", text(&o));
+    assert_eq!(text(&o).matches("started ").count(), 4, "{}", text(&o));
+    assert!(text(&o).contains("started the ema comparison after them"), "{}", text(&o));
     // The bound only matters if a run hangs: three runs compiling on a loaded 2-core CI machine took ~15 minutes.
     let mut c = device_gpu(&dir, &["protocol-wait", "1800"]);
     c.env("RUNS", &runs);
@@ -291,6 +293,16 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
         assert!(String::from_utf8_lossy(&encoder).contains("\"extractor.mlp.0.weight\""), "{name}:\n{}", logs());
         assert!(!policy.join("last.safetensors").exists());
     }
+    // The comparison ran after the runs (protocol-wait waited for it) on base's checkpoint only, and is filed.
+    let average = read(&docs.join("average.md"));
+    assert!(
+        average.contains("`base/dial-turn/dp3/seed0/policy/last.safetensors` | 2 |"),
+        "{average}\n{}",
+        read(&runs.join("pair.log"))
+    );
+    assert!(!average.contains("ddim011") && !average.contains("frozen"), "{average}");
+    let records = read(&docs.join("average.jsonl"));
+    assert_eq!(records.lines().count(), 2, "averaged and online:\n{records}");
     let table = read(&docs.join("variants.md"));
     for row in ["| base | `` | dp3 | 2 |", "| ddim011 | `-s policy.model.sampler.ddim_update", "| frozen |"] {
         assert!(table.contains(row), "{row}:\n{table}");
