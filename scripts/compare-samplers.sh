@@ -1,41 +1,48 @@
 #!/usr/bin/env bash
-# Two acting choices on the same policies and the same episodes, a paired comparison with no training noise in
-# it. PAIR=ddim (the default): the two DDIM updates (`policy.model.sampler.ddim_update`, `afro eval
-# --ddim-update textbook|diffusers_0_11`), into OUT/samplers.md (a table) and OUT/samplers.jsonl. PAIR=ema: a
-# `policy.ema` run's averaged parameters against its optimised ones (`afro eval --online`; `last.safetensors`
-# only), into OUT/average.md and OUT/average.jsonl.
-#   [PAIR=ddim|ema EPISODES=50 SEED=1000] [AFRO="python3 -m afro"] scripts/compare-samplers.sh OUT CHECKPOINT...
+# Two acting choices on the same policies, a paired comparison with no training noise in it. PAIR=ddim (the
+# default): the two DDIM updates (`policy.model.sampler.ddim_update`, `afro eval --ddim-update
+# textbook|diffusers_0_11`) on the same episodes, into OUT/samplers.md (a table) and OUT/samplers.jsonl. PAIR=ema:
+# a `policy.ema` run's averaged parameters against its optimised ones (`afro eval --online`; `last.safetensors`
+# only) on the same episodes, into OUT/average.md and OUT/average.jsonl. PAIR=starts: the demos' own initial
+# states (episodes 0..EPISODES-1 of the demos' seed DEMO_SEED, default 0, which are the training episodes when the
+# demos kept every candidate: `demos/TASK.json` says kept = candidates) against as many fresh ones of SEED, into
+# OUT/starts.md and OUT/starts.jsonl: does the policy reproduce its own demos, or fail there too?
+#   [PAIR=ddim|ema|starts EPISODES=50 SEED=1000 DEMO_SEED=0] [AFRO="python3 -m afro"] scripts/compare-samplers.sh OUT CHECKPOINT...
 # (AFRO: the command that runs afro, target/release/afro here; on the device the wheel's `python3 -m afro`.)
 set -euo pipefail
 out=$1; shift
 read -ra afro <<< "${AFRO:-target/release/afro}"
 episodes=${EPISODES:-50} seed=${SEED:-1000} pair=${PAIR:-ddim}
+seeds=("$seed" "$seed")
 case $pair in
-  ddim) name=samplers key=ddim_update first=textbook second=diffusers_0_11
+  ddim) name=samplers first=textbook second=diffusers_0_11
         choices=("--ddim-update textbook" "--ddim-update diffusers_0_11") ;;
-  ema) name=average key=parameters first=averaged second=online choices=("" "--online") ;;
-  *) echo "PAIR=$pair: expected ddim or ema" >&2; exit 2 ;;
+  ema) name=average first=averaged second=online choices=("" "--online") ;;
+  starts) name=starts first=demos_starts second=fresh_starts choices=("" "") seeds=("${DEMO_SEED:-0}" "$seed") ;;
+  *) echo "PAIR=$pair: expected ddim, ema or starts" >&2; exit 2 ;;
 esac
 mkdir -p "$out"
 : > "$out/$name.jsonl"
 for ck in "$@"; do
-  for choice in "${choices[@]}"; do
-    # `afro eval --json` writes the result as one object; the .jsonl takes it as one line.
+  for i in 0 1; do
+    # `afro eval --json` writes the result as one object; the .jsonl takes it as one line, tagged with the choice.
     rm -f "$out/eval.json"
     # shellcheck disable=SC2086
-    "${afro[@]}" eval "$ck" --episodes "$episodes" --seed "$seed" $choice --json "$out/eval.json" 2>&1 \
+    "${afro[@]}" eval "$ck" --episodes "$episodes" --seed "${seeds[$i]}" ${choices[$i]} --json "$out/eval.json" 2>&1 \
       | grep ' success ' | tail -1
-    python3 -c 'import json, sys; print(json.dumps(json.load(open(sys.argv[1]))))' "$out/eval.json" >> "$out/$name.jsonl"
+    label=$([ "$i" = 0 ] && echo "$first" || echo "$second")
+    python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r["choice"] = sys.argv[2]; print(json.dumps(r))' \
+      "$out/eval.json" "$label" >> "$out/$name.jsonl"
   done
 done
 rm -f "$out/eval.json"
-python3 - "$out/$name" "$key" "$first" "$second" <<'PY'
+python3 - "$out/$name" "$first" "$second" <<'PY'
 import json, sys, pathlib
-stem, key, first, second = pathlib.Path(sys.argv[1]), *sys.argv[2:]
+stem, first, second = pathlib.Path(sys.argv[1]), *sys.argv[2:]
 rows = [json.loads(l) for l in stem.with_suffix(".jsonl").read_text().splitlines() if l.strip()]
 by = {}
 for r in rows:
-    by.setdefault(r["checkpoint"], {})[r[key]] = r
+    by.setdefault(r["checkpoint"], {})[r["choice"]] = r
 lines = [f"| checkpoint | episodes | {first} | {second} | difference |", "|---|---|---|---|---|"]
 for ck, u in by.items():
     name = "/".join(pathlib.Path(ck).parts[-6:])  # RUN/TASK/METHOD/seedN/policy/FILE: a variant names its RUN

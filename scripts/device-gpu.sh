@@ -289,8 +289,8 @@ PY
         --quiet -s "tasks=[\"$task\"]" -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}"
       echo "started $name (pid $!): ${sets[*]}"
     done < "$3"
-    # PAIR=ema|ddim: once these variants end, a paired comparison on each one's last policy checkpoint
-    # (scripts/compare-samplers.sh, EPISODES each, into $RUNS/average.md or samplers.md), so a single held machine
+    # PAIR=ema|ddim|starts: once these variants end, a paired comparison on each one's last policy checkpoint
+    # (scripts/compare-samplers.sh, EPISODES each, into $RUNS/average.md, samplers.md or starts.md), so a single held machine
     # gives both the runs and their comparison; protocol-wait waits for it too.
     if [ -n "${PAIR:-}" ]; then
       PAIR=$PAIR detached "$runs/pair.log" bash "$0" pair-after "$runs" "$runs/variants.txt"
@@ -309,7 +309,7 @@ PY
       for ck in "$runs/$name"/*/*/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
     done < "$3"
     [ ${#cks[@]} -gt 0 ] || { echo "no policy checkpoint to compare under $runs"; exit 1; }
-    AFRO="python3 -m afro" EPISODES=${EPISODES:-200} scripts/compare-samplers.sh "$runs" "${cks[@]}"
+    AFRO="python3 -m afro" EPISODES=${EPISODES:-200} "$(dirname "$0")/compare-samplers.sh" "$runs" "${cks[@]}"
     ;;
   stop)
     # stop METHOD...: ends the named methods' pretraining or policy processes (e.g. one that cannot finish in the
@@ -415,7 +415,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim|starts] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

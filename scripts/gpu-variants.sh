@@ -22,7 +22,7 @@ for n in $names; do
   DOCS="$docs/$n" scripts/gpu-results.sh "$tmp/$n.tgz" "$machine" | sed "s/^/$n: /"
 done
 # variants-start's PAIR comparison (compare-samplers.sh's table and records), when it ran.
-for f in average.md average.jsonl samplers.md samplers.jsonl pair.log; do
+for f in average.md average.jsonl samplers.md samplers.jsonl starts.md starts.jsonl pair.log; do
   if [ -f "$tmp/$f" ]; then cp "$tmp/$f" "$docs/$f"; fi
 done
 # The scores are each variant's report's (report.csv, written by gpu-results.sh's `afro report`): one row per run.

@@ -189,7 +189,8 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert!(protocol.contains("samplers (exit 0)"), "{}", read(&runs.join("samplers.log")));
     let samplers = read(&task.join("samplers/samplers.md"));
     for method in ["dp3", "afro", "dynamo3d"] {
-        let row = format!("| `dial-turn/{method}/seed0/policy/last.safetensors` | 2 |");
+        // The row names the runs folder too (a variant's name), then TASK/METHOD/seedN/policy/FILE.
+        let row = format!("/dial-turn/{method}/seed0/policy/last.safetensors` | 2 |");
         assert!(samplers.contains(&row), "{row}:\n{samplers}");
     }
     let evaluations = read(&task.join("samplers/samplers.jsonl"));
@@ -304,7 +305,11 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
     let records = read(&docs.join("average.jsonl"));
     assert_eq!(records.lines().count(), 2, "averaged and online:\n{records}");
     let table = read(&docs.join("variants.md"));
-    for row in ["| base | `` | dp3 | 2 |", "| ddim011 | `-s policy.model.sampler.ddim_update", "| frozen |"] {
+    for row in [
+        "| base | `-s policy.ema.enabled=true` | dp3 | 2 |",
+        "| ddim011 | `-s policy.model.sampler.ddim_update",
+        "| frozen |",
+    ] {
         assert!(table.contains(row), "{row}:\n{table}");
     }
     assert!(table.contains("| random-frozen | 2 |"), "{table}");

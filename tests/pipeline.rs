@@ -422,25 +422,32 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     let (with_ema, without) = (dir.join("ema.safetensors"), dir.join("plain.safetensors"));
     averaged.save(&with_ema).unwrap();
     plain.save(&without).unwrap();
-    let o = std::process::Command::new("scripts/compare-samplers.sh")
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .arg(dir.join("paired"))
-        .arg(&with_ema)
-        .env("PAIR", "ema")
-        .env("EPISODES", "2")
-        .env("AFRO", env!("CARGO_BIN_EXE_afro"))
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", text(&o));
-    let records: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("paired/average.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    // `compare-samplers.sh` with PAIR and its other settings on one checkpoint into dir/OUT: its records and table.
+    let paired = |out: &str, ck: &Path, envs: &[(&str, &str)]| {
+        let o = std::process::Command::new("scripts/compare-samplers.sh")
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .arg(dir.join(out))
+            .arg(ck)
+            .envs(envs.iter().copied())
+            .env("EPISODES", "2")
+            .env("AFRO", env!("CARGO_BIN_EXE_afro"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        let name = if out == "paired" { "average" } else { out };
+        let read = |ext: &str| std::fs::read_to_string(dir.join(out).join(format!("{name}.{ext}"))).unwrap();
+        let records: Vec<serde_json::Value> = read("jsonl").lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        (records, read("md"))
+    };
+    let (records, table) = paired("paired", &with_ema, &[("PAIR", "ema")]);
     let acted: Vec<_> = records.iter().map(|r| (r["parameters"].as_str(), r["episodes"].as_u64())).collect();
     assert_eq!(acted, [(Some("averaged"), Some(2)), (Some("online"), Some(2))]);
-    let table = std::fs::read_to_string(dir.join("paired/average.md")).unwrap();
     assert!(table.contains("| averaged | online |") && table.contains("ema.safetensors` | 2 |"), "{table}");
+    // `PAIR=starts`: the demos' seed's first episodes against as many of the fresh seed, one record each.
+    let (records, table) = paired("starts", &without, &[("PAIR", "starts"), ("SEED", "1000"), ("DEMO_SEED", "3")]);
+    let seeds: Vec<_> = records.iter().map(|r| (r["choice"].as_str(), r["seed"].as_u64())).collect();
+    assert_eq!(seeds, [(Some("demos_starts"), Some(3)), (Some("fresh_starts"), Some(1000))]);
+    assert!(table.contains("| demos_starts | fresh_starts |") && table.contains("plain.safetensors` | 2 |"), "{table}");
     let o = afro().args(["eval", without.to_str().unwrap(), "--online"]).output().unwrap();
     assert!(!o.status.success());
     assert!(text(&o).contains("--online needs") && text(&o).contains("plain.safetensors"), "{}", text(&o));
