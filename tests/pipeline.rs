@@ -81,7 +81,7 @@ fn kill_after_checkpoint(args: &[&str], checkpoint: &Path, epochs: u64) -> u64 {
         }
         if let Ok(ck) = Checkpoint::load(checkpoint) {
             if (1..epochs).contains(&ck.meta.epoch) {
-                std::thread::sleep(Duration::from_millis(300));
+                // Killed at once: on an idle CPU a tiny run's remaining epochs can end inside any fixed delay.
                 killed_at = Some(ck.meta.epoch);
                 break;
             }
