@@ -21,6 +21,7 @@ case $pair in
   starts) name=starts first=demos_starts second=fresh_starts choices=("" "") seeds=("${DEMO_SEED:-0}" "$seed") ;;
   *) echo "PAIR=$pair: expected ddim, ema or starts" >&2; exit 2 ;;
 esac
+labels=("$first" "$second")
 mkdir -p "$out"
 : > "$out/$name.jsonl"
 for ck in "$@"; do
@@ -30,9 +31,8 @@ for ck in "$@"; do
     # shellcheck disable=SC2086
     "${afro[@]}" eval "$ck" --episodes "$episodes" --seed "${seeds[$i]}" ${choices[$i]} --json "$out/eval.json" 2>&1 \
       | grep ' success ' | tail -1
-    label=$([ "$i" = 0 ] && echo "$first" || echo "$second")
     python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r["choice"] = sys.argv[2]; print(json.dumps(r))' \
-      "$out/eval.json" "$label" >> "$out/$name.jsonl"
+      "$out/eval.json" "${labels[$i]}" >> "$out/$name.jsonl"
   done
 done
 rm -f "$out/eval.json"

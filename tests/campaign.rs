@@ -189,8 +189,8 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert!(protocol.contains("samplers (exit 0)"), "{}", read(&runs.join("samplers.log")));
     let samplers = read(&task.join("samplers/samplers.md"));
     for method in ["dp3", "afro", "dynamo3d"] {
-        // The row names the runs folder too (a variant's name), then TASK/METHOD/seedN/policy/FILE.
-        let row = format!("/dial-turn/{method}/seed0/policy/last.safetensors` | 2 |");
+        // The row names the runs folder too (for a variant, its name), then TASK/METHOD/seedN/policy/FILE.
+        let row = format!("| `runs/dial-turn/{method}/seed0/policy/last.safetensors` | 2 |");
         assert!(samplers.contains(&row), "{row}:\n{samplers}");
     }
     let evaluations = read(&task.join("samplers/samplers.jsonl"));

@@ -422,11 +422,12 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
     let (with_ema, without) = (dir.join("ema.safetensors"), dir.join("plain.safetensors"));
     averaged.save(&with_ema).unwrap();
     plain.save(&without).unwrap();
-    // `compare-samplers.sh` with PAIR and its other settings on one checkpoint into dir/OUT: its records and table.
-    let paired = |out: &str, ck: &Path, envs: &[(&str, &str)]| {
+    // `compare-samplers.sh` with PAIR and its other settings on one checkpoint into dir/NAME, where it writes
+    // NAME.jsonl and NAME.md (NAME: the pair's): its records and table.
+    let paired = |name: &str, ck: &Path, envs: &[(&str, &str)]| {
         let o = std::process::Command::new("scripts/compare-samplers.sh")
             .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .arg(dir.join(out))
+            .arg(dir.join(name))
             .arg(ck)
             .envs(envs.iter().copied())
             .env("EPISODES", "2")
@@ -434,12 +435,11 @@ fn policy_killed_then_resumed_equals_an_uninterrupted_run() {
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", text(&o));
-        let name = if out == "paired" { "average" } else { out };
-        let read = |ext: &str| std::fs::read_to_string(dir.join(out).join(format!("{name}.{ext}"))).unwrap();
+        let read = |ext: &str| std::fs::read_to_string(dir.join(name).join(format!("{name}.{ext}"))).unwrap();
         let records: Vec<serde_json::Value> = read("jsonl").lines().map(|l| serde_json::from_str(l).unwrap()).collect();
         (records, read("md"))
     };
-    let (records, table) = paired("paired", &with_ema, &[("PAIR", "ema")]);
+    let (records, table) = paired("average", &with_ema, &[("PAIR", "ema")]);
     let acted: Vec<_> = records.iter().map(|r| (r["parameters"].as_str(), r["episodes"].as_u64())).collect();
     assert_eq!(acted, [(Some("averaged"), Some(2)), (Some("online"), Some(2))]);
     assert!(table.contains("| averaged | online |") && table.contains("ema.safetensors` | 2 |"), "{table}");
