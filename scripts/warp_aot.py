@@ -80,15 +80,19 @@ def main() -> None:
     ap.add_argument("--batches", default="128,4096", help="the batch sizes the GPU run builds (eval, training)")
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--points", type=int, default=0, help="render point clouds of this size too (0: physics only)")
+    ap.add_argument("--no-retaining-wall", action="store_true", help="the MetaWorld scenes without their table wall")
+    ap.add_argument("--render-sites", action="store_true", help="the MetaWorld scenes with their sites drawn")
     a = ap.parse_args()
+    scene = {} if not (a.no_retaining_wall or a.render_sites) else {
+        "retaining_wall": not a.no_retaining_wall, "render_sites": a.render_sites}
     start = time.time()
     with recording_launch_blocks() as blocks:
         for task in a.tasks:
             for b in (int(x) for x in a.batches.split(",")):
                 if a.points > 0:
-                    ExpertCollector(task, batch=b, points=a.points, steps=2).collect(0, 0)
+                    ExpertCollector(task, batch=b, points=a.points, steps=2, **scene).collect(0, 0)
                     continue
-                env = suite.build(task, b, points=0, impl="warp").env
+                env = suite.build(task, b, points=0, impl="warp", **scene).env
                 state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
                 state = jax.jit(jax.vmap(env.step))(state, jnp.zeros((b, env.action_size)))
                 jax.block_until_ready(state.obs)

@@ -32,6 +32,14 @@ pub struct Args {
     /// Frame of the stored points: `world`, or `crop` (the camera-relative crop frame the reference stores)
     #[arg(long, value_parser = parse_frame, default_value = "world")]
     pub frame: afro_envs::PointFrame,
+    /// Leave out the wall round MetaWorld's table top, as the reference code's bundled MetaWorld does
+    /// (metaworld 3.1.1's scene has it). Evaluation then runs in the same scene.
+    #[arg(long)]
+    pub no_retaining_wall: bool,
+    /// Draw MetaWorld's visible sites (the target marker among them) into the clouds, as the reference's OpenGL
+    /// renderer does.
+    #[arg(long)]
+    pub render_sites: bool,
     /// Steps per episode (default: the task's cap, 200 for MetaWorld, 300 for Adroit).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -74,6 +82,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         batch: a.batch,
         points: a.points,
         frame: a.frame,
+        retaining_wall: !a.no_retaining_wall,
+        render_sites: a.render_sites,
         steps: a.steps,
         min_success_steps: a.min_success_steps,
         max_tries_per_episode: a.max_tries_per_episode,

@@ -5,6 +5,9 @@
 - The push task: batched reset and steps give finite observations, the hand follows the commanded direction,
   and a jitted rollout of the expert returns arrays of the documented shapes.
 - The reference crop: on push, it keeps the table top and the object and drops everything below the table.
+- The retaining wall round the table (metaworld's scene) can be left out, as the reference's bundled MetaWorld
+  does: its points are gone from the cloud.
+- render_sites: the target marker is drawn where metaworld moves its goal site, and the physics is unchanged.
 
 The first warp compile of a scene takes minutes on CPU; kernels are cached in ~/.cache/warp.
 """
@@ -143,6 +146,79 @@ def test_reference_crop_keeps_the_table_top_and_the_object(push_env):
     assert pts[:, 2].min() > -0.01, "nothing below the table top"
     obj = np.asarray(s.obs[4:7])
     assert (np.linalg.norm(pts - obj, axis=1) < 0.05).sum() >= 3, "the puck is in the cloud"
+
+
+def _reset_cloud(env):
+    s = jax.jit(env.reset)(jax.random.key(0))
+    batched = jax.jit(jax.vmap(lambda _: s.pipeline_state))(jnp.arange(1))
+    r = pointcloud.PointCloudRenderer(env.mj_model, env.mjx_model, 1, pointcloud.CameraSpec(points=512))
+    depth, _ = jax.jit(r.depth)(batched)
+    return np.asarray(jax.jit(r.points)(depth, batched)[0])
+
+
+def _on_retaining_wall(pts):
+    """Points on metaworld's retaining wall: above the table top and below the wall's 12 cm, at the table's edges
+    (scene/basic_scene.xml: walls at x = +-0.69 and y = 0.6 -+ 0.39, 1 cm thick)."""
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    edge = (np.abs(x) > 0.675) | (y < 0.225) | (y > 0.975)
+    return edge & (z > 0.005) & (z < 0.125)
+
+
+def test_the_retaining_wall_can_be_left_out_as_the_reference_scene_does(push_env):
+    no_wall = MetaWorldEnv(tasks.get("push"), batch=2, camera=pointcloud.CameraSpec(), retaining_wall=False)
+    assert push_env.mj_model.ngeom - no_wall.mj_model.ngeom == 4  # the wall's four boxes
+    assert mujoco.mj_name2id(no_wall.mj_model, mujoco.mjtObj.mjOBJ_BODY, "RetainingWall") == -1
+    with_wall, without = _reset_cloud(push_env), _reset_cloud(no_wall)
+    assert _on_retaining_wall(with_wall).mean() > 0.1, "metaworld's scene: the wall takes a share of the cloud"
+    assert not _on_retaining_wall(without).any(), "no point where the wall was"
+    # The points go elsewhere (table, robot, puck), so the cloud keeps its size.
+    assert without.shape == with_wall.shape == (512, 3)
+    from afro_envs import suite
+    with pytest.raises(ValueError, match="retaining_wall is a MetaWorld scene option"):
+        suite.build("adroit-door", 1, points=0, retaining_wall=False)
+
+
+def test_render_sites_draws_the_target_marker_where_metaworld_moves_it_and_leaves_the_physics_alone():
+    """metaworld moves its `goal` site to the task's target after every step (not at reset); the reference's
+    OpenGL depth render draws sites, ours draws geoms, so render_sites adds a massless, collision-free copy."""
+    from brax.envs.wrappers.training import VmapWrapper
+    from afro_envs.metaworld_env import TARGET_MARKER
+
+    cam = pointcloud.CameraSpec(points=2048)
+    plain = MetaWorldEnv(tasks.get("push"), batch=1, camera=cam)
+    marked = MetaWorldEnv(tasks.get("push"), batch=1, camera=cam, render_sites=True)
+    assert np.array_equal(plain.mj_model.body_mass, marked.mj_model.body_mass[:plain.mj_model.nbody])
+    marker = mujoco.mj_name2id(marked.mj_model, mujoco.mjtObj.mjOBJ_BODY, TARGET_MARKER)
+    site = mujoco.mj_name2id(plain.mj_model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+    runs = []
+    for env in (plain, marked):
+        venv = VmapWrapper(env)
+        s = jax.jit(venv.reset)(jax.random.split(jax.random.key(3), 1))
+        at_reset = np.asarray(s.pipeline_state.xpos[0, marker]) if env is marked else None
+        step = jax.jit(venv.step)
+        xs = []
+        for t in range(6):
+            s = step(s, jnp.array([[0.5, 0.3, -0.2, 1.0 if t > 2 else -1.0]]))
+            xs.append(np.asarray(s.pipeline_state.qpos[0]))
+        runs.append((np.stack(xs), s, at_reset))
+    (q_plain, _, _), (q_marked, s, at_reset) = runs
+    np.testing.assert_array_equal(q_plain, q_marked)  # the copy never touches the physics
+    # At reset the marker is where the scene puts the site; after a step, at the episode's goal.
+    np.testing.assert_allclose(at_reset, plain.mj_model.site_pos[site], atol=1e-6)
+    goal = np.asarray(s.info["goal"][0])
+    assert np.abs(goal - plain.mj_model.site_pos[site]).max() > 0.01, "the goal moved away from the site's XML place"
+    np.testing.assert_allclose(np.asarray(s.pipeline_state.xpos[0, marker]), goal, atol=1e-6)
+    # And the depth render sees it: dense clouds with it have points on its 2 cm sphere, those without none.
+    counts = []
+    for env in (plain, marked):
+        r = pointcloud.PointCloudRenderer(env.mj_model, env.mjx_model, 1, cam)
+        ps = s.pipeline_state if env is marked else runs[0][1].pipeline_state
+        depth, _ = jax.jit(r.depth)(ps)
+        pts = np.asarray(jax.jit(r.points)(depth, ps)[0])
+        # On the sphere's upper half, above the table top (z = 0) the goal sits 1-2 cm over.
+        on_sphere = np.abs(np.linalg.norm(pts - goal, axis=1) - 0.02) < 0.004
+        counts.append(int((on_sphere & (pts[:, 2] > goal[2] + 0.005)).sum()))
+    assert counts[0] == 0 and counts[1] >= 2, counts
 
 
 def test_expert_rollout_shapes():

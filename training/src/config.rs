@@ -93,6 +93,14 @@ pub struct DemosConfig {
     /// The frame the demos' points are stored in, and so the frame policies see in evaluation: `world`, or `crop`
     /// (the camera-relative crop frame the reference stores its clouds in).
     pub point_frame: afro_envs::PointFrame,
+    /// MetaWorld scenes keep the 12 cm wall round the table top that metaworld 3.1.1's scene has (`true`), or
+    /// leave it out as the MetaWorld bundled with the reference code does (`false`). Demos and evaluation share
+    /// it; Adroit scenes have no such wall (only `true` is accepted there).
+    pub retaining_wall: bool,
+    /// Clouds see MetaWorld's visible sites (the small spheres on the robot and objects, and the target marker
+    /// metaworld moves to each episode's goal), as the reference's OpenGL renderer draws them (`true`); our
+    /// renderer otherwise draws geoms only (`false`). Physics is the same either way. MetaWorld only.
+    pub render_sites: bool,
     /// Keep an episode when success held on at least this many steps (default: the task family's reference
     /// filter, 5 for MetaWorld, 10 for Adroit).
     pub min_success_steps: Option<usize>,
@@ -117,6 +125,8 @@ impl Default for DemosConfig {
             batch: 25,
             points: 512,
             point_frame: afro_envs::PointFrame::World,
+            retaining_wall: true,
+            render_sites: false,
             min_success_steps: None,
             seed: 0,
             steps: None,
@@ -665,6 +675,7 @@ mod tests {
         assert_eq!(r.policy.model.sampler.ddim_update, DdimUpdate::Diffusers011);
         assert_eq!((r.demos.points, r.policy.eval_points), (1024, Some(512)));
         assert_eq!(r.demos.point_frame, afro_envs::PointFrame::Crop);
+        assert!(!r.demos.retaining_wall && r.demos.render_sites, "the bundled MetaWorld's scene and renderer");
         assert_eq!(r.pretrain.model.target_norm, afro_models::afro::TargetNorm::None);
         // The rest is the paper protocol's.
         assert_eq!((r.tasks.clone(), r.demos.episodes, r.pretrain.epochs), (paper.tasks, 25, paper.pretrain.epochs));
@@ -690,6 +701,14 @@ mod tests {
     }
 
     #[test]
+    fn the_reference_scene_is_two_demos_switches_off_by_default() {
+        let d = RunConfig::parse("", &[]).unwrap().demos;
+        assert!(d.retaining_wall && !d.render_sites, "metaworld's own scene by default");
+        let r = RunConfig::parse("", &["demos.retaining_wall=false".into(), "demos.render_sites=true".into()]).unwrap();
+        assert!(!r.demos.retaining_wall && r.demos.render_sites);
+    }
+
+    #[test]
     fn compute_selects_the_lowering_dtype() {
         let cfg = RunConfig::parse("compute = \"bf16\"\n", &[]).unwrap();
         assert_eq!(cfg.compute.options().compute, afro_dsl::DType::Bf16);
@@ -706,6 +725,8 @@ mod tests {
             ("policy.model.sampler.ddim_update", "\"diffusers_0_30\""),
             ("compute", "\"f16\""),
             ("demos.point_frame", "\"camera\""),
+            ("demos.retaining_wall", "\"no\""),
+            ("demos.render_sites", "1"),
         ] {
             let e = format!("{:#}", RunConfig::parse("", &[format!("{key}={value}")]).unwrap_err());
             let leaf = key.rsplit('.').next().unwrap();

@@ -21,6 +21,10 @@ pub struct DemoSettings {
     pub points: usize,
     /// The frame the points are stored in.
     pub frame: afro_envs::PointFrame,
+    /// The MetaWorld scene keeps its retaining wall (see `DemosConfig::retaining_wall`).
+    pub retaining_wall: bool,
+    /// The clouds see MetaWorld's sites (see `DemosConfig::render_sites`).
+    pub render_sites: bool,
     /// Steps per episode (None: the task's cap).
     pub steps: Option<usize>,
     /// Keep an episode if success held on at least this many steps (None: the task family's default, see
@@ -31,6 +35,12 @@ pub struct DemoSettings {
     /// The trained expert's file (required for Adroit tasks, refused for MetaWorld's scripted ones).
     pub expert: Option<PathBuf>,
 }
+
+/// The dataset metadata key that records whether the MetaWorld scene kept its retaining wall (absent in files
+/// from before the option: they kept it).
+pub const RETAINING_WALL_KEY: &str = "retaining_wall";
+/// The key that records whether the clouds saw MetaWorld's sites (absent in earlier files: they did not).
+pub const RENDER_SITES_KEY: &str = "render_sites";
 
 /// How making a demo set went; `afro run` keeps it beside the file (`TASK.json`) for runs that reuse the demos.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -84,6 +94,12 @@ pub fn collect_on(
 ) -> anyhow::Result<DemoSummary> {
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "demos: episodes and batch must be at least 1");
     check_expert(task, a.expert.as_deref())?;
+    anyhow::ensure!(
+        (a.retaining_wall && !a.render_sites) || matches!(task, SimTask::MetaWorld(_)),
+        "`{}` is an Adroit task: demos.retaining_wall = false and demos.render_sites = true (--no-retaining-wall, \
+         --render-sites) change MetaWorld scenes only",
+        task.name()
+    );
     let min_success_steps = a.min_success_steps.unwrap_or_else(|| task.default_min_success_steps());
     let describe = afro_lowering::error::py_error(py);
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -91,7 +107,12 @@ pub fn collect_on(
     }
     let started = std::time::Instant::now();
     let mesh = parallel.rollout_mesh(py);
-    let clouds = afro_envs::rollout::Clouds { points: a.points, frame: a.frame };
+    let clouds = afro_envs::rollout::Clouds {
+        points: a.points,
+        frame: a.frame,
+        retaining_wall: a.retaining_wall,
+        render_sites: a.render_sites,
+    };
     let collector =
         ExpertCollector::sharded(py, task.name(), a.batch, clouds, a.steps, mesh.as_ref(), a.expert.as_deref())
             .map_err(describe)
@@ -108,6 +129,8 @@ pub fn collect_on(
     };
     info.extra.insert("expert".into(), expert);
     info.extra.insert("min_success_steps".into(), min_success_steps.to_string());
+    info.extra.insert(RETAINING_WALL_KEY.into(), a.retaining_wall.to_string());
+    info.extra.insert(RENDER_SITES_KEY.into(), a.render_sites.to_string());
     info.extra.insert("backend".into(), "mjx-warp".into());
     let mut writer = DatasetWriter::create(path, info)?;
     let bar = ProgressBar::new(a.episodes as u64);

@@ -37,8 +37,22 @@ struct Identity<'a> {
     encoder_from: Option<String>,
     /// The demos' point frame, which evaluation renders in.
     point_frame: afro_envs::PointFrame,
+    /// Written only when the wall is left out, so the policies of earlier runs keep their identity (and resume).
+    #[serde(skip_serializing_if = "is_true")]
+    retaining_wall: bool,
+    /// Written only when on, for the same reason.
+    #[serde(skip_serializing_if = "is_false")]
+    render_sites: bool,
     policy: &'a PolicyStageConfig,
     model: &'a PolicyConfig,
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -152,6 +166,8 @@ pub fn run(
         method,
         encoder_from: encoder_identity,
         point_frame: cfg.demos.point_frame,
+        retaining_wall: cfg.demos.retaining_wall,
+        render_sites: cfg.demos.render_sites,
         policy: p,
         model: &pc,
     })?;
@@ -193,6 +209,8 @@ pub fn run(
         success_steps: p.success_steps,
         points: p.eval_points,
         frame: cfg.demos.point_frame,
+        retaining_wall: cfg.demos.retaining_wall,
+        render_sites: cfg.demos.render_sites,
         opts,
         parallel: &parallel,
     };
@@ -401,6 +419,8 @@ struct ActSettings<'a> {
     /// Points the evaluation renders per cloud (None: the training clouds'); the encoder takes any count.
     points: Option<usize>,
     frame: afro_envs::PointFrame,
+    retaining_wall: bool,
+    render_sites: bool,
     opts: afro_lowering::LowerOptions,
     /// Episodes of a batch are split over its rollout mesh.
     parallel: &'a afro_lowering::Parallel,
@@ -412,9 +432,11 @@ impl Acting {
         // The acting graph never freezes anything, so the encoder mode is not part of its identity.
         let shape = PolicyConfig { encoder_mode: EncoderMode::Frozen, ..model.clone() };
         let key = format!(
-            "{}|{:?}|{}|{}|{:?}|{:?}|{:?}|{}|{}",
+            "{}|{:?}|{}|{}|{}|{}|{:?}|{:?}|{:?}|{}|{}",
             s.task,
             s.frame,
+            s.retaining_wall,
+            s.render_sites,
             s.batch,
             s.action_steps,
             s.max_steps,
@@ -443,6 +465,8 @@ impl Acting {
                 action_dim: Some(model.action_dim),
                 success_steps: s.success_steps,
                 point_frame: s.frame,
+                retaining_wall: s.retaining_wall,
+                render_sites: s.render_sites,
             },
             mesh.as_ref(),
         )
@@ -528,6 +552,15 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         }
     }
     let point_frame: afro_envs::PointFrame = stored_or_default(&identity, "point_frame", path)?;
+    // Stored only when they differ from the earlier scene (see `Identity`).
+    let stored_bool = |key: &str, absent: bool| -> anyhow::Result<bool> {
+        match identity.get(key) {
+            None => Ok(absent),
+            Some(v) => v.as_bool().with_context(|| format!("{}: the stored `{key}` is not a bool", path.display())),
+        }
+    };
+    let retaining_wall = stored_bool("retaining_wall", true)?;
+    let render_sites = stored_bool("render_sites", false)?;
     let compute: Compute = stored_or_default(&identity, "compute", path)?;
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
     let task = match (&request.task, &trained_on) {
@@ -568,6 +601,8 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         success_steps: stage.success_steps,
         points: stage.eval_points,
         frame: point_frame,
+        retaining_wall,
+        render_sites,
         opts,
         parallel: &parallel,
     };

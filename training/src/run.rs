@@ -42,6 +42,8 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
         batch: d.batch.min(d.episodes),
         points: d.points,
         frame: d.point_frame,
+        retaining_wall: d.retaining_wall,
+        render_sites: d.render_sites,
         steps: d.steps,
         min_success_steps: d.min_success_steps,
         max_tries_per_episode: 10,
@@ -230,6 +232,24 @@ fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
             return Err(mismatch(format!("episodes of {} steps but demos.steps = {steps}", e.len())));
         }
     }
+    let info = &data.demos.info;
+    // Clouds only: demos without points record no camera.
+    if let Some(frame) = info.camera.get("frame").filter(|f| f.as_str() != d.point_frame.as_str()) {
+        return Err(mismatch(format!(
+            "points in the `{frame}` frame but demos.point_frame = \"{}\"",
+            d.point_frame.as_str()
+        )));
+    }
+    // Files from before the options kept the wall and drew no sites.
+    for (key, before, want) in [
+        (crate::demos::RETAINING_WALL_KEY, "true", d.retaining_wall),
+        (crate::demos::RENDER_SITES_KEY, "false", d.render_sites),
+    ] {
+        let have = info.extra.get(key).map_or(before, String::as_str);
+        if have != want.to_string() {
+            return Err(mismatch(format!("demos made with {key} = {have} but demos.{key} = {want}")));
+        }
+    }
     Ok(())
 }
 
@@ -270,6 +290,36 @@ mod tests {
         // A record that is not one reads as none.
         std::fs::write(dir.join("dial-turn.json"), "not json").unwrap();
         assert_eq!(recorded_demo_seconds(&demos), 0.0);
+        let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn reused_demos_must_come_from_the_configured_scene_and_frame() {
+        let dir = std::env::temp_dir().join(format!("afro-demo-scene-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("sample.mcap");
+        afro_data::sample::write_sample(&path).unwrap();
+        let mut data = TaskDemos::load("sample", path, 0.0).unwrap();
+        let mut cfg = RunConfig::default();
+        cfg.demos.episodes = afro_data::sample::EPISODES;
+        cfg.demos.points = afro_data::sample::POINTS;
+        // The sample records neither key: made before the options, so with the wall, in the world frame.
+        check_demos(&cfg, &data).unwrap();
+        cfg.demos.retaining_wall = false;
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("retaining_wall = true but demos.retaining_wall = false"), "{err}");
+        data.demos.info.extra.insert(crate::demos::RETAINING_WALL_KEY.into(), "false".into());
+        check_demos(&cfg, &data).unwrap();
+        cfg.demos.render_sites = true;
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("render_sites = false but demos.render_sites = true"), "{err}");
+        data.demos.info.extra.insert(crate::demos::RENDER_SITES_KEY.into(), "true".into());
+        check_demos(&cfg, &data).unwrap();
+        data.demos.info.camera.insert("frame".into(), "crop".into());
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("`crop` frame but demos.point_frame = \"world\""), "{err}");
+        cfg.demos.point_frame = afro_envs::PointFrame::Crop;
+        check_demos(&cfg, &data).unwrap();
         let _ = std::fs::remove_dir_all(dir);
     }
 }

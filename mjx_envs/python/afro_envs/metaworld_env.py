@@ -124,12 +124,70 @@ class TaskDef:
     contact_sensors: tuple[tuple[str, str, str], ...] = ()
     difficulty: str = ""
     max_steps: int = 200
+    # The site metaworld puts at the task's target after every step (its _target_site_config; None: it moves
+    # none), and where: "goal" (the target, State.info["goal"]) or a Reset.extra key. Seen only with
+    # render_sites (the reference's renderer draws sites).
+    target_site: str | None = "goal"
+    target_at: str = "goal"
 
 
-def load_model(task: TaskDef) -> mujoco.MjModel:
+# The table top's 12 cm wall on its four edges in metaworld 3.1.1's scene (scene/basic_scene.xml). The MetaWorld
+# the reference code bundles has it commented out, so its clouds (and physics) have no such wall.
+RETAINING_WALL = "RetainingWall"
+
+
+# The mocap body that carries the target site's copy (render_sites), placed where metaworld puts that site.
+TARGET_MARKER = "afro_target_marker"
+
+
+def _visible_sites(m: mujoco.MjModel) -> list[int]:
+    """Sites MuJoCo's OpenGL renderer draws by default: groups 0-2, not fully transparent, of some size."""
+    return [i for i in range(m.nsite)
+            if m.site_group[i] <= 2 and m.site_rgba[i][3] > 0 and m.site_size[i].max() > 0]
+
+
+def _add_site_geoms(spec: mujoco.MjSpec, m: mujoco.MjModel, task: TaskDef) -> None:
+    """A massless, collision-free geom in place of each visible site, so the depth render (which draws geoms)
+    sees what the reference's OpenGL depth render sees: the sites too. The target site's copy sits on a mocap
+    body of its own, moved to the target by the environment as metaworld moves the site."""
+    target = None
+    if task.target_site is not None:
+        target = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, task.target_site)
+        if target < 0:
+            raise KeyError(f"task {task.name}: no site `{task.target_site}` to follow its target")
+    for i in _visible_sites(m):
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, i)
+        if i == target:
+            # Its XML place at first: metaworld repositions it only after a step.
+            parent = spec.worldbody.add_body(name=TARGET_MARKER, pos=_site_world_pos(m, i), mocap=True)
+            pos, quat = (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)
+        else:
+            # The site's own body (some are unnamed); the compiled model's sites keep the spec's order.
+            parent = (spec.site(name) if name else spec.sites[i]).parent
+            pos, quat = m.site_pos[i], m.site_quat[i]
+        parent.add_geom(name=f"afro_site_{name or i}", type=mujoco.mjtGeom(int(m.site_type[i])), size=m.site_size[i],
+                        pos=pos, quat=quat, rgba=m.site_rgba[i], group=int(m.site_group[i]), contype=0,
+                        conaffinity=0, density=0.0, mass=0.0)
+
+
+def _site_world_pos(m: mujoco.MjModel, i: int) -> np.ndarray:
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return d.site_xpos[i].copy()
+
+
+def load_model(task: TaskDef, retaining_wall: bool = True, render_sites: bool = False) -> mujoco.MjModel:
     """The task's scene as metaworld builds it, with `movable_bodies` made mocap, the task's contact sensors
-    added and the mocap weld set."""
+    added and the mocap weld set; `retaining_wall=False` leaves out the table's retaining wall (the reference's
+    scene); `render_sites` adds a visual copy of every visible site (see `_add_site_geoms`)."""
     spec = mujoco.MjSpec.from_file(metaworld_asset(task.xml))
+    if not retaining_wall:
+        wall = spec.body(RETAINING_WALL)
+        if wall is None:
+            raise KeyError(f"task {task.name}: its scene has no `{RETAINING_WALL}` body to leave out")
+        spec.delete(wall)
+    if render_sites:
+        _add_site_geoms(spec, spec.compile(), task)
     for name in task.movable_bodies:
         body = spec.body(name)
         if body is None:
@@ -185,13 +243,16 @@ class MetaWorldEnv(Env):
     """One MetaWorld task on MJX. Wrap with brax's VmapWrapper / EpisodeWrapper / AutoResetWrapper to batch."""
 
     def __init__(self, task: TaskDef, impl: str = "warp", batch: int = 1, contacts_per_world: int = 64,
-                 njmax: int = 256, camera=None):
+                 njmax: int = 256, camera=None, retaining_wall: bool = True, render_sites: bool = False):
         """`batch`: how many environments are stepped together (MJX-Warp sizes its contact buffer across all
         worlds; C MuJoCo sees up to ~32 contacts per world on these scenes, so 64 leaves room). `camera`: a
-        pointcloud.CameraSpec to place before the model goes to the device (for rendering)."""
+        pointcloud.CameraSpec to place before the model goes to the device (for rendering). `retaining_wall`:
+        keep the table's retaining wall (metaworld's scene) or leave it out (the reference's). `render_sites`:
+        the clouds see metaworld's visible sites, its target marker among them, as the reference's renderer
+        draws them (`load_model`); physics is unchanged."""
         self.task = task
         self.impl = impl
-        self.mj_model = load_model(task)
+        self.mj_model = load_model(task, retaining_wall, render_sites)
         if camera is not None:
             from .pointcloud import place_camera  # pylint: disable=import-outside-toplevel
 
@@ -204,6 +265,9 @@ class MetaWorldEnv(Env):
         self._mocap_quat0 = jnp.asarray(tmpl.mocap_quat, jnp.float32)
         self._ctrl0 = jnp.asarray(tmpl.ctrl, jnp.float32)
         self._hand_mocap = self.scene.mocap("mocap")
+        # metaworld moves its target site to the target after every step (not at reset).
+        self._marker_mocap = (self.scene.mocap(TARGET_MARKER)
+                              if render_sites and task.target_site is not None else None)
         self._ids = dict(hand=self.scene.body("hand"), right=self.scene.body("rightclaw"),
                          left=self.scene.body("leftclaw"))
         self.mjx_model = mjx.put_model(self.mj_model, impl=impl)
@@ -259,6 +323,8 @@ class MetaWorldEnv(Env):
         d = d.replace(mocap_pos=pos, mocap_quat=quat, ctrl=jnp.stack([action[3], -action[3]]))
         for _ in range(FRAME_SKIP):
             d = mjx.step(self.mjx_model, d)
+        if self._marker_mocap is not None:
+            d = d.replace(mocap_pos=d.mocap_pos.at[self._marker_mocap].set(state.info[self.task.target_at]))
         d = mjx.forward(self.mjx_model, d)
         current = self._current_obs(d)
         obs = self._obs(current, state.info["prev_obs"], state.info["goal"])

@@ -83,11 +83,17 @@ def episode_success(flags: jax.Array, rule: str) -> jax.Array:
 
 
 def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_options: dict | None = None,
-          frame: str = WORLD) -> Suite:
+          frame: str = WORLD, retaining_wall: bool = True, render_sites: bool = False) -> Suite:
     """The task's environment for `batch` worlds with its default camera (none for points = 0), its clouds in
     `frame`. `reward_options`: AdroitEnv's training-reward keywords (door_approach_weight); success never depends
-    on them."""
+    on them. `retaining_wall`: a MetaWorld scene keeps the wall round its table top (metaworld 3.1.1's) or leaves
+    it out (the reference's bundled MetaWorld); Adroit scenes have none. `render_sites`: the clouds see
+    MetaWorld's visible sites, the target marker among them, as the reference's OpenGL renderer draws them."""
     fam = family(task)
+    if fam != METAWORLD and not retaining_wall:
+        raise ValueError(f"task `{task}`: retaining_wall is a MetaWorld scene option; {fam} scenes have no such wall")
+    if fam != METAWORLD and render_sites:
+        raise ValueError(f"task `{task}`: render_sites is a MetaWorld scene option (Adroit's clouds are its own)")
     camera = default_camera(task, points, frame)
     reward_options = dict(reward_options or {})
     if fam == METAWORLD:
@@ -95,7 +101,8 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
             raise ValueError(f"task `{task}`: reward options {sorted(reward_options)} are for Adroit tasks")
         from .metaworld_env import FRAME_SKIP, MetaWorldEnv  # pylint: disable=import-outside-toplevel
 
-        env = MetaWorldEnv(tasks.get(task), impl=impl, batch=batch, camera=camera)
+        env = MetaWorldEnv(tasks.get(task), impl=impl, batch=batch, camera=camera, retaining_wall=retaining_wall,
+                          render_sites=render_sites)
         s = env.scene
         hand, right, left = s.body("hand"), s.site("rightEndEffector"), s.site("leftEndEffector")
 

@@ -280,6 +280,7 @@ HANDLE_PRESS = TaskDef(
     success=_handle_press_success,
     movable_bodies=("box",),
     difficulty=DIFFICULTY["handle-press"],
+    target_site=None,  # metaworld moves no site to its target here
 )
 
 
@@ -345,6 +346,7 @@ BIN_PICKING = TaskDef(
     objects=_body_pos_xquat("obj"),
     success=_near_goal(0.05),
     difficulty=DIFFICULTY["bin-picking"],
+    target_site=None,  # metaworld moves no site to its target here
 )
 
 
@@ -383,6 +385,7 @@ COFFEE_PULL = TaskDef(
     success=_near_goal(0.07),
     movable_bodies=("coffee_machine",),
     difficulty=DIFFICULTY["coffee-pull"],
+    target_site="mug_goal",
 )
 
 
@@ -555,6 +558,7 @@ PICK_OUT_OF_HOLE = TaskDef(
     objects=_body_pos_xquat("obj"),
     success=_near_goal(0.07),
     difficulty=DIFFICULTY["pick-out-of-hole"],
+    target_at="obj_init_pos",  # metaworld puts its goal site where the puck starts, in the hole
 )
 
 

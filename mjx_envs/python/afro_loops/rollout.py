@@ -30,15 +30,17 @@ class ExpertCollector:
     """Rolls out the task's expert on `batch` environments for the task's episode cap (split over the data axis
     of `mesh` when given). `expert`: None for MetaWorld (its scripted expert); for Adroit a jittable callable
     obs [obs_size] -> action [nu] in [-1, 1], or a path for `afro_envs.trained_expert.load_expert` (see
-    `suite.expert_policy`)."""
+    `suite.expert_policy`). `retaining_wall`, `render_sites`: see `suite.build`."""
 
     def __init__(self, task: str, batch: int, points: int = 512, impl: str = "warp", steps: int | None = None,
-                 mesh=None, expert=None, frame: str = WORLD):
+                 mesh=None, expert=None, frame: str = WORLD, retaining_wall: bool = True,
+                 render_sites: bool = False):
         policy = suite.expert_policy(task, expert)  # before the (slow) env build: a missing expert fails fast
         local = sharding.local_batch(batch, mesh)
         sharding.check_render(mesh, points)
         # Each device steps its own `local` worlds (MJX-Warp sizes the contact pool for them).
-        self.suite = suite.build(task, local, points, impl, frame=frame)
+        self.suite = suite.build(task, local, points, impl, frame=frame, retaining_wall=retaining_wall,
+                                  render_sites=render_sites)
         self.env, self.camera = self.suite.env, self.suite.camera
         self.batch, self.mesh = batch, mesh
         self.steps = steps or self.suite.max_steps
