@@ -142,6 +142,10 @@ case $what in
     mapfile -t mw < <(sed -n '/^tasks = \[/,/^\]/p' configs/paper.toml | grep -o '"[a-z-]*"' | tr -d '"')
     WARP_CACHE_PATH="$stage/aot-mw" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py "${mw[@]}" \
       --batches 25,50 --points 512 2>&1 | grep -v "$WARP_NOISE" | tail -1
+    # The reference's scene (docs/results/variants-reference-scene.txt's tasks) builds other kernels.
+    WARP_CACHE_PATH="$stage/aot-mw" PYTHONPATH=mjx_envs/python "$py" scripts/warp_aot.py dial-turn coffee-pull \
+      push-wall peg-insert-side --batches 25,50 --points 512 --no-retaining-wall --render-sites 2>&1 \
+      | grep -v "$WARP_NOISE" | tail -1
     trim_kernel_cache "$stage/aot-mw"
     tar -C "$stage/aot-mw" -cf - . | xz -9 -T2 > .device/warp-mw-all.tar.xz
     ls -la .device/warp-mw-all.tar.xz
