@@ -83,8 +83,7 @@ def main() -> None:
     ap.add_argument("--no-retaining-wall", action="store_true", help="the MetaWorld scenes without their table wall")
     ap.add_argument("--render-sites", action="store_true", help="the MetaWorld scenes with their sites drawn")
     a = ap.parse_args()
-    scene = {} if not (a.no_retaining_wall or a.render_sites) else {
-        "retaining_wall": not a.no_retaining_wall, "render_sites": a.render_sites}
+    scene = {"retaining_wall": not a.no_retaining_wall, "render_sites": a.render_sites}
     start = time.time()
     with recording_launch_blocks() as blocks:
         for task in a.tasks:

@@ -90,10 +90,8 @@ pub struct EvalShape<'a> {
     pub action_dim: Option<usize>,
     pub success_steps: SuccessSteps,
     pub point_frame: crate::PointFrame,
-    /// The MetaWorld scene's retaining wall, as in the demos (see [`crate::rollout::Clouds`]).
-    pub retaining_wall: bool,
-    /// The clouds see MetaWorld's sites, as in the demos (see [`crate::rollout::Clouds`]).
-    pub render_sites: bool,
+    /// The demos' scene.
+    pub scene: crate::Scene,
 }
 
 impl PolicyEvaluator {
@@ -121,8 +119,7 @@ impl PolicyEvaluator {
             action_dim: None,
             success_steps: SuccessSteps::Any,
             point_frame: crate::PointFrame::World,
-            retaining_wall: true,
-            render_sites: false,
+            scene: crate::Scene::default(),
         };
         Self::new(py, &shape, None)
     }
@@ -141,8 +138,7 @@ impl PolicyEvaluator {
         kw.set_item("action_dim", s.action_dim)?;
         kw.set_item("success_steps", s.success_steps.as_str())?;
         kw.set_item("frame", s.point_frame.as_str())?;
-        kw.set_item("retaining_wall", s.retaining_wall)?;
-        kw.set_item("render_sites", s.render_sites)?;
+        s.scene.set_kwargs(&kw)?;
         kw.set_item("mesh", crate::rollout::rollout_mesh(py, mesh, s.points)?)?;
         let inner = m.getattr("PolicyEvaluator")?.call((s.task, s.batch), Some(&kw))?;
         let max_steps: usize = inner.getattr("max_steps")?.extract()?;

@@ -31,6 +31,34 @@ impl PointFrame {
         }
     }
 }
+
+/// Which MetaWorld scene the demos and the evaluation are built in: metaworld 3.1.1's (the default), or with
+/// the reference's differences switched on. Both switches change MetaWorld scenes only; Adroit takes the default.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Scene {
+    /// Keep the wall round the table top (metaworld 3.1.1's scene) or leave it out (the reference's bundled
+    /// MetaWorld). It is in the clouds and in the physics.
+    pub retaining_wall: bool,
+    /// The clouds see MetaWorld's visible sites (its target marker among them), as the reference's OpenGL
+    /// renderer draws them; the physics is unchanged.
+    pub render_sites: bool,
+}
+
+impl Default for Scene {
+    fn default() -> Self {
+        Scene { retaining_wall: true, render_sites: false }
+    }
+}
+
+impl Scene {
+    /// The keywords the Python collector and evaluator take.
+    pub(crate) fn set_kwargs(&self, kw: &pyo3::Bound<'_, pyo3::types::PyDict>) -> pyo3::PyResult<()> {
+        use pyo3::types::PyDictMethods;
+        kw.set_item("retaining_wall", self.retaining_wall)?;
+        kw.set_item("render_sites", self.render_sites)
+    }
+}
+
 /// The task registry (its own pyo3-free crate, so the report reads it without Python).
 pub use afro_tasks as registry;
 pub use registry::{AdroitTask, Difficulty, SimTask, Task, ADROIT_TASKS, TASKS};

@@ -73,12 +73,7 @@ pub fn rollout_mesh<'py>(
 pub struct Clouds {
     pub points: usize,
     pub frame: crate::PointFrame,
-    /// A MetaWorld scene keeps the wall round its table top (metaworld 3.1.1's scene) or leaves it out (the
-    /// reference's bundled MetaWorld). It is in the clouds and in the physics; Adroit scenes have none.
-    pub retaining_wall: bool,
-    /// The clouds see MetaWorld's visible sites (its target marker among them), as the reference's OpenGL
-    /// renderer draws them; the physics is unchanged.
-    pub render_sites: bool,
+    pub scene: crate::Scene,
 }
 
 impl ExpertCollector {
@@ -99,8 +94,7 @@ impl ExpertCollector {
         let kw = PyDict::new(py);
         kw.set_item("points", points)?;
         kw.set_item("frame", clouds.frame.as_str())?;
-        kw.set_item("retaining_wall", clouds.retaining_wall)?;
-        kw.set_item("render_sites", clouds.render_sites)?;
+        clouds.scene.set_kwargs(&kw)?;
         kw.set_item("steps", steps)?;
         kw.set_item("mesh", rollout_mesh(py, mesh, points)?)?;
         kw.set_item("expert", expert.map(|p| p.to_string_lossy().into_owned()))?;

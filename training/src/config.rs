@@ -113,6 +113,11 @@ pub struct DemosConfig {
 }
 
 impl DemosConfig {
+    /// The scene demos and evaluation are built in.
+    pub fn scene(&self) -> afro_envs::Scene {
+        afro_envs::Scene { retaining_wall: self.retaining_wall, render_sites: self.render_sites }
+    }
+
     pub fn expert_path(&self, task: &str) -> PathBuf {
         self.experts.get(task).cloned().unwrap_or_else(|| PathBuf::from(format!("experts/{task}/expert.safetensors")))
     }
@@ -125,8 +130,8 @@ impl Default for DemosConfig {
             batch: 25,
             points: 512,
             point_frame: afro_envs::PointFrame::World,
-            retaining_wall: true,
-            render_sites: false,
+            retaining_wall: afro_envs::Scene::default().retaining_wall,
+            render_sites: afro_envs::Scene::default().render_sites,
             min_success_steps: None,
             seed: 0,
             steps: None,

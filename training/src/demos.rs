@@ -21,10 +21,8 @@ pub struct DemoSettings {
     pub points: usize,
     /// The frame the points are stored in.
     pub frame: afro_envs::PointFrame,
-    /// The MetaWorld scene keeps its retaining wall (see `DemosConfig::retaining_wall`).
-    pub retaining_wall: bool,
-    /// The clouds see MetaWorld's sites (see `DemosConfig::render_sites`).
-    pub render_sites: bool,
+    /// The scene the demos are made in (see `DemosConfig::retaining_wall`, `render_sites`).
+    pub scene: afro_envs::Scene,
     /// Steps per episode (None: the task's cap).
     pub steps: Option<usize>,
     /// Keep an episode if success held on at least this many steps (None: the task family's default, see
@@ -95,7 +93,7 @@ pub fn collect_on(
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "demos: episodes and batch must be at least 1");
     check_expert(task, a.expert.as_deref())?;
     anyhow::ensure!(
-        (a.retaining_wall && !a.render_sites) || matches!(task, SimTask::MetaWorld(_)),
+        a.scene == afro_envs::Scene::default() || matches!(task, SimTask::MetaWorld(_)),
         "`{}` is an Adroit task: demos.retaining_wall = false and demos.render_sites = true (--no-retaining-wall, \
          --render-sites) change MetaWorld scenes only",
         task.name()
@@ -107,12 +105,7 @@ pub fn collect_on(
     }
     let started = std::time::Instant::now();
     let mesh = parallel.rollout_mesh(py);
-    let clouds = afro_envs::rollout::Clouds {
-        points: a.points,
-        frame: a.frame,
-        retaining_wall: a.retaining_wall,
-        render_sites: a.render_sites,
-    };
+    let clouds = afro_envs::rollout::Clouds { points: a.points, frame: a.frame, scene: a.scene };
     let collector =
         ExpertCollector::sharded(py, task.name(), a.batch, clouds, a.steps, mesh.as_ref(), a.expert.as_deref())
             .map_err(describe)
@@ -129,8 +122,8 @@ pub fn collect_on(
     };
     info.extra.insert("expert".into(), expert);
     info.extra.insert("min_success_steps".into(), min_success_steps.to_string());
-    info.extra.insert(RETAINING_WALL_KEY.into(), a.retaining_wall.to_string());
-    info.extra.insert(RENDER_SITES_KEY.into(), a.render_sites.to_string());
+    info.extra.insert(RETAINING_WALL_KEY.into(), a.scene.retaining_wall.to_string());
+    info.extra.insert(RENDER_SITES_KEY.into(), a.scene.render_sites.to_string());
     info.extra.insert("backend".into(), "mjx-warp".into());
     let mut writer = DatasetWriter::create(path, info)?;
     let bar = ProgressBar::new(a.episodes as u64);

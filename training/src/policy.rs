@@ -37,10 +37,10 @@ struct Identity<'a> {
     encoder_from: Option<String>,
     /// The demos' point frame, which evaluation renders in.
     point_frame: afro_envs::PointFrame,
-    /// Written only when the wall is left out, so the policies of earlier runs keep their identity (and resume).
+    /// The scene's switches, each written only where it is not the default, so the policies of earlier runs keep
+    /// their identity (and resume).
     #[serde(skip_serializing_if = "is_true")]
     retaining_wall: bool,
-    /// Written only when on, for the same reason.
     #[serde(skip_serializing_if = "is_false")]
     render_sites: bool,
     policy: &'a PolicyStageConfig,
@@ -209,8 +209,7 @@ pub fn run(
         success_steps: p.success_steps,
         points: p.eval_points,
         frame: cfg.demos.point_frame,
-        retaining_wall: cfg.demos.retaining_wall,
-        render_sites: cfg.demos.render_sites,
+        scene: cfg.demos.scene(),
         opts,
         parallel: &parallel,
     };
@@ -419,8 +418,7 @@ struct ActSettings<'a> {
     /// Points the evaluation renders per cloud (None: the training clouds'); the encoder takes any count.
     points: Option<usize>,
     frame: afro_envs::PointFrame,
-    retaining_wall: bool,
-    render_sites: bool,
+    scene: afro_envs::Scene,
     opts: afro_lowering::LowerOptions,
     /// Episodes of a batch are split over its rollout mesh.
     parallel: &'a afro_lowering::Parallel,
@@ -432,11 +430,10 @@ impl Acting {
         // The acting graph never freezes anything, so the encoder mode is not part of its identity.
         let shape = PolicyConfig { encoder_mode: EncoderMode::Frozen, ..model.clone() };
         let key = format!(
-            "{}|{:?}|{}|{}|{}|{}|{:?}|{:?}|{:?}|{}|{}",
+            "{}|{:?}|{:?}|{}|{}|{:?}|{:?}|{:?}|{}|{}",
             s.task,
             s.frame,
-            s.retaining_wall,
-            s.render_sites,
+            s.scene,
             s.batch,
             s.action_steps,
             s.max_steps,
@@ -465,8 +462,7 @@ impl Acting {
                 action_dim: Some(model.action_dim),
                 success_steps: s.success_steps,
                 point_frame: s.frame,
-                retaining_wall: s.retaining_wall,
-                render_sites: s.render_sites,
+                scene: s.scene,
             },
             mesh.as_ref(),
         )
@@ -559,8 +555,11 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
             Some(v) => v.as_bool().with_context(|| format!("{}: the stored `{key}` is not a bool", path.display())),
         }
     };
-    let retaining_wall = stored_bool("retaining_wall", true)?;
-    let render_sites = stored_bool("render_sites", false)?;
+    let before = afro_envs::Scene::default();
+    let scene = afro_envs::Scene {
+        retaining_wall: stored_bool("retaining_wall", before.retaining_wall)?,
+        render_sites: stored_bool("render_sites", before.render_sites)?,
+    };
     let compute: Compute = stored_or_default(&identity, "compute", path)?;
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
     let task = match (&request.task, &trained_on) {
@@ -601,8 +600,7 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         success_steps: stage.success_steps,
         points: stage.eval_points,
         frame: point_frame,
-        retaining_wall,
-        render_sites,
+        scene,
         opts,
         parallel: &parallel,
     };

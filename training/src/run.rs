@@ -42,8 +42,7 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
         batch: d.batch.min(d.episodes),
         points: d.points,
         frame: d.point_frame,
-        retaining_wall: d.retaining_wall,
-        render_sites: d.render_sites,
+        scene: d.scene(),
         steps: d.steps,
         min_success_steps: d.min_success_steps,
         max_tries_per_episode: 10,
@@ -240,12 +239,13 @@ fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
             d.point_frame.as_str()
         )));
     }
-    // Files from before the options kept the wall and drew no sites.
+    // Files from before the options were made in the default scene.
+    let before = afro_envs::Scene::default();
     for (key, before, want) in [
-        (crate::demos::RETAINING_WALL_KEY, "true", d.retaining_wall),
-        (crate::demos::RENDER_SITES_KEY, "false", d.render_sites),
+        (crate::demos::RETAINING_WALL_KEY, before.retaining_wall, d.retaining_wall),
+        (crate::demos::RENDER_SITES_KEY, before.render_sites, d.render_sites),
     ] {
-        let have = info.extra.get(key).map_or(before, String::as_str);
+        let have = info.extra.get(key).map_or_else(|| before.to_string(), String::clone);
         if have != want.to_string() {
             return Err(mismatch(format!("demos made with {key} = {have} but demos.{key} = {want}")));
         }
