@@ -180,11 +180,12 @@ case $what in
     fi
     cp -r /tmp/unpack/site/. "$SITE/"
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
-    # Caches an earlier machine returned (`CACHES=1 ... experts-wait`): Warp's kernels (sm_90, for H100 and H200)
-    # and XLA's executables (used only where the device kind matches) save most of the first compile.
-    while read -r cache dir; do
-      if [ -f ".device/$cache.tar.xz" ]; then mkdir -p "$dir" && tar -C "$dir" -xJf ".device/$cache.tar.xz"; fi
-    done <<< $'warp-cache .device-experts\njax-cache .device-home'
+    # Caches an earlier machine returned (`CACHES=1 ... experts-wait` or `protocol-wait`): Warp's kernels (sm_90,
+    # for H100 and H200) and XLA's executables (used only where the device kind matches, so one archive per kind
+    # may be carried, e.g. jax-cache-h100.tar.xz beside jax-cache-h200.tar.xz: their keys differ) save most of
+    # the first compiles.
+    if [ -f .device/warp-cache.tar.xz ]; then mkdir -p .device-experts && tar -C .device-experts -xJf .device/warp-cache.tar.xz; fi
+    for c in .device/jax-cache*.tar.xz; do [ -f "$c" ] && mkdir -p .device-home && tar -C .device-home -xJf "$c"; done
     # Warp's kernels of the MetaWorld tasks (pack's warp-mw-all), where the protocol's processes look for them.
     for c in .device/warp-mw-*.tar.xz; do [ -f "$c" ] && mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
     if [ -f .device/adroit-assets.tar.xz ]; then tar -C "$SITE" -xJf .device/adroit-assets.tar.xz; fi
@@ -262,10 +263,12 @@ PY
     # `protocol-wait SECONDS` calls.
     task=${2:-next}
     if [ "$task" = next ]; then
-      # The campaign: the first task of the paper's order (configs/paper.toml) with no results committed yet.
-      task=$(scripts/campaign-next.sh docs/results configs/paper.toml)
-      [ -n "$task" ] || { echo "every task of configs/paper.toml has results in docs/results/"; exit 0; }
+      # The campaign: the first task of the paper's order (configs/paper.toml) with no results committed yet and
+      # no protocol started on this machine (.device-claimed), so each `protocol-start next` takes its own task.
+      task=$(scripts/campaign-next.sh docs/results configs/paper.toml .device-claimed)
+      [ -n "$task" ] || { echo "every task of configs/paper.toml has results in docs/results/ or was started here"; exit 0; }
     fi
+    echo "$task" >> .device-claimed
     echo "protocol: $task"
     runs=${RUNS:-$PWD/.device-runs}
     mkdir -p "$runs"

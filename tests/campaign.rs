@@ -56,8 +56,16 @@ fn with_path(c: &mut Command, bin: &Path) {
 }
 
 fn next_task(bin: &Path, results: &Path, config: &Path) -> String {
+    next_unclaimed_task(bin, results, config, None)
+}
+
+/// `campaign-next.sh RESULTS CONFIG [CLAIMED]`: the next task, skipping those listed in `claimed`.
+fn next_unclaimed_task(bin: &Path, results: &Path, config: &Path, claimed: Option<&Path>) -> String {
     let mut c = script("campaign-next.sh");
     c.arg(results).arg(config);
+    if let Some(claimed) = claimed {
+        c.arg(claimed);
+    }
     with_path(&mut c, bin);
     let o = c.output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
@@ -99,6 +107,14 @@ fn the_campaign_picks_the_first_task_of_the_config_without_results() {
     std::fs::create_dir_all(results.join("dial-turn")).unwrap();
     std::fs::write(results.join("README.md"), "a file is not a task's results").unwrap();
     assert_eq!(next_task(&bin, &results, &config), "handle-press");
+    // A task a protocol already started on this machine (`.device-claimed`) is skipped, so a second
+    // `protocol-start next` beside the first takes the task after it; a claimed file not yet written claims none.
+    let claimed = dir.join("claimed");
+    assert_eq!(next_unclaimed_task(&bin, &results, &config, Some(&claimed)), "handle-press");
+    std::fs::write(&claimed, "handle-press\n").unwrap();
+    assert_eq!(next_unclaimed_task(&bin, &results, &config, Some(&claimed)), "push");
+    std::fs::write(&claimed, "handle-press\npush\n").unwrap();
+    assert_eq!(next_unclaimed_task(&bin, &results, &config, Some(&claimed)), "", "every task taken");
     std::fs::create_dir_all(results.join("handle-press")).unwrap();
     assert_eq!(next_task(&bin, &results, &config), "push");
     std::fs::create_dir_all(results.join("push")).unwrap();
