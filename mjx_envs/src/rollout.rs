@@ -76,10 +76,21 @@ pub struct Clouds {
     pub scene: crate::Scene,
 }
 
+/// Which expert acts and which of its actions are recorded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ExpertSource<'a> {
+    /// The trained expert's file for an Adroit task (required there; MetaWorld tasks use their scripted expert
+    /// and take none).
+    pub file: Option<&'a std::path::Path>,
+    /// Record the scripted expert's actions clipped to [-1, 1], as the env executes them (`true`), or as
+    /// metaworld's `get_action` returns them (`false`, what the reference records; the env steps the same).
+    /// MetaWorld only.
+    pub clip_actions: bool,
+}
+
 impl ExpertCollector {
     /// A collector whose batch splits its environments over `mesh` (see [`rollout_mesh`]), with `clouds.points`
-    /// points per cloud in `clouds.frame`. `expert`: the trained expert's file for an Adroit task (required there;
-    /// MetaWorld tasks use their scripted expert and take none).
+    /// points per cloud in `clouds.frame`, acting and recording as `expert` says.
     pub fn sharded(
         py: Python<'_>,
         task: &str,
@@ -87,7 +98,7 @@ impl ExpertCollector {
         clouds: Clouds,
         steps: Option<usize>,
         mesh: Option<&Bound<'_, PyAny>>,
-        expert: Option<&std::path::Path>,
+        expert: ExpertSource<'_>,
     ) -> PyResult<Self> {
         let points = clouds.points;
         let m = import(py, "afro_loops.rollout")?;
@@ -97,7 +108,8 @@ impl ExpertCollector {
         clouds.scene.set_kwargs(&kw)?;
         kw.set_item("steps", steps)?;
         kw.set_item("mesh", rollout_mesh(py, mesh, points)?)?;
-        kw.set_item("expert", expert.map(|p| p.to_string_lossy().into_owned()))?;
+        kw.set_item("expert", expert.file.map(|p| p.to_string_lossy().into_owned()))?;
+        kw.set_item("clip_actions", expert.clip_actions)?;
         let inner = m.getattr("ExpertCollector")?.call((task, batch), Some(&kw))?;
         let steps: usize = inner.getattr("steps")?.extract()?;
         let dt: f64 = inner.getattr("dt")?.extract()?;

@@ -40,6 +40,10 @@ pub struct Args {
     /// renderer does.
     #[arg(long)]
     pub render_sites: bool,
+    /// Record the scripted expert's actions as metaworld's `get_action` returns them, before the clip to [-1, 1]
+    /// the env applies anyway (what the reference records).
+    #[arg(long)]
+    pub raw_actions: bool,
     /// Steps per episode (default: the task's cap, 200 for MetaWorld, 300 for Adroit).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -87,6 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         min_success_steps: a.min_success_steps,
         max_tries_per_episode: a.max_tries_per_episode,
         expert: a.expert,
+        clip_actions: !a.raw_actions,
     };
     with_python(|py| {
         let s = afro_training::demos::collect(py, task, &settings, &path)?;

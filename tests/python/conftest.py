@@ -152,3 +152,37 @@ def assert_close(a, b, tol=1e-6, what=""):
 @pytest.fixture
 def spec_builder():
     return build
+
+
+# ----------------------------------------------------------------------------------------------------
+# convolutions (PyTorch definitions, explicit sums over taps; the op tests and the U-Net reference use them)
+# ----------------------------------------------------------------------------------------------------
+
+
+def conv1d_ref(x, w, bias, stride, padding):
+    """PyTorch's Conv1d in float64: x [n, c_in, len], w [c_out, c_in, k]."""
+    n, c_in, length = x.shape
+    c_out, _, k = w.shape
+    l_out = (length + 2 * padding - k) // stride + 1
+    y = np.zeros((n, c_out, l_out))
+    for t in range(l_out):
+        for j in range(k):
+            pos = t * stride + j - padding
+            if 0 <= pos < length:
+                # y[n, o, t] += sum_c w[o, c, j] x[n, c, pos]
+                y[:, :, t] += x[:, :, pos] @ w[:, :, j].T
+    return y + bias[None, :, None]
+
+
+def conv_transpose1d_ref(x, w, bias, stride, padding, output_padding):
+    """PyTorch's ConvTranspose1d in float64: x [n, c_in, len], w [c_in, c_out, k]."""
+    n, c_in, length = x.shape
+    _, c_out, k = w.shape
+    full = (length - 1) * stride + (k - 1) + output_padding + 1
+    y = np.zeros((n, c_out, full))
+    for i in range(length):
+        for j in range(k):
+            # input position i, tap j scatter to output position i*stride + j (before cropping `padding`)
+            y[:, :, i * stride + j] += x[:, :, i] @ w[:, :, j]
+    y = y[:, :, padding:full - padding]
+    return y + bias[None, :, None]

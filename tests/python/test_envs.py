@@ -26,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from afro_envs import pointcloud, tasks  # noqa: E402
+from afro_envs import pointcloud, suite, tasks  # noqa: E402
 from afro_envs.metaworld_env import MetaWorldEnv, rotmat_to_quat_xyzw  # noqa: E402
 
 BOX_HALF = (0.10, 0.05, 0.04)
@@ -173,7 +173,6 @@ def test_the_retaining_wall_can_be_left_out_as_the_reference_scene_does(push_env
     assert not _on_retaining_wall(without).any(), "no point where the wall was"
     # The points go elsewhere (table, robot, puck), so the cloud keeps its size.
     assert without.shape == with_wall.shape == (512, 3)
-    from afro_envs import suite
     with pytest.raises(ValueError, match="retaining_wall is a MetaWorld scene option"):
         suite.build("adroit-door", 1, points=0, retaining_wall=False)
 
@@ -234,6 +233,29 @@ def test_expert_rollout_shapes():
     # Episode i of a seed does not depend on the batch it ran in.
     again = ExpertCollector("push", batch=1, points=0, steps=2).collect(seed=0, first=1)
     np.testing.assert_allclose(again["obs"][0, 0], out["obs"][1, 0], atol=1e-5)
+
+
+def test_unclipped_expert_actions_are_metaworlds_get_action_and_step_the_env_alike():
+    """clip_actions=False records what metaworld's scripted policy returns (the reference records that), which
+    the env clips to [-1, 1] before acting, so the episode is the clipped one step for step."""
+    import warnings
+
+    from afro_loops.rollout import ExpertCollector
+    from metaworld.policies import ENV_POLICY_MAP
+
+    # handle-press's gain of 25 takes its actions far outside [-1, 1] while the hand travels.
+    clipped = ExpertCollector("handle-press", batch=1, points=0, steps=6).collect(seed=0, first=0)
+    raw = ExpertCollector("handle-press", batch=1, points=0, steps=6, clip_actions=False).collect(seed=0, first=0)
+    assert np.abs(raw["action"]).max() > 2.0
+    np.testing.assert_allclose(raw["obs"], clipped["obs"], atol=1e-6)
+    np.testing.assert_allclose(np.clip(raw["action"], -1, 1), clipped["action"], atol=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # metaworld's `move` warns about actions outside [-1, 1]
+        policy = ENV_POLICY_MAP["handle-press-v3"]()
+        want = np.stack([policy.get_action(o.astype(np.float64)) for o in raw["obs"][0]])
+    np.testing.assert_allclose(raw["action"][0], want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="MetaWorld's scripted experts"):
+        suite.expert_policy("adroit-door", lambda o: o, clip_actions=False)
 
 
 def test_crop_frame_clouds_are_the_world_clouds_turned_into_the_crop_frame():

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_close, build, one_layer
+from conftest import assert_close, build, conv1d_ref, conv_transpose1d_ref, one_layer
 
 F64 = np.float64
 
@@ -272,35 +272,8 @@ def test_group_norm(groups, lead):
 
 
 # ----------------------------------------------------------------------------------------------------
-# convolutions (PyTorch definitions, explicit sums over taps)
+# convolutions (against conftest's PyTorch definitions, explicit sums over taps)
 # ----------------------------------------------------------------------------------------------------
-
-
-def _conv1d(x, w, bias, stride, padding):
-    n, c_in, length = x.shape
-    c_out, _, k = w.shape
-    l_out = (length + 2 * padding - k) // stride + 1
-    y = np.zeros((n, c_out, l_out))
-    for t in range(l_out):
-        for j in range(k):
-            pos = t * stride + j - padding
-            if 0 <= pos < length:
-                # y[n, o, t] += sum_c w[o, c, j] x[n, c, pos]
-                y[:, :, t] += x[:, :, pos] @ w[:, :, j].T
-    return y + bias[None, :, None]
-
-
-def _conv_transpose1d(x, w, bias, stride, padding, output_padding):
-    n, c_in, length = x.shape
-    _, c_out, k = w.shape
-    full = (length - 1) * stride + (k - 1) + output_padding + 1
-    y = np.zeros((n, c_out, full))
-    for i in range(length):
-        for j in range(k):
-            # input position i, tap j scatter to output position i*stride + j (before cropping `padding`)
-            y[:, :, i * stride + j] += x[:, :, i] @ w[:, :, j]
-    y = y[:, :, padding:full - padding]
-    return y + bias[None, :, None]
 
 
 # XLA's conv sums the c_in*k products in its own order (for the transposed conv over a zero-dilated input),
@@ -336,7 +309,7 @@ def _conv_model(transpose):
 
 @pytest.mark.parametrize("kernel,stride,padding", CONV_CASES)
 @pytest.mark.parametrize("lead", sorted(LEADS))
-def test_conv1d(kernel, stride, padding, lead):
+def testconv1d_ref(kernel, stride, padding, lead):
     b, outs = _conv_model(False)
     length = 11
     l_out = (length + 2 * padding - kernel) // stride + 1
@@ -344,7 +317,7 @@ def test_conv1d(kernel, stride, padding, lead):
     w, bias = f64(b.params[f"{name}.weight"]), f64(b.params[f"{name}.bias"])
     assert w.shape == (5, 3, kernel) and bias.shape == (5,)
     x = f64(b.inputs[f"x_{lead}"])
-    ref = _conv1d(x.reshape((-1, 3, length)), w, bias, stride, padding)
+    ref = conv1d_ref(x.reshape((-1, 3, length)), w, bias, stride, padding)
     out = outs[name]
     assert out.shape == x.shape[:-2] + (5, l_out)
     assert_close(out, ref.reshape(out.shape), CONV_TOL)
@@ -352,7 +325,7 @@ def test_conv1d(kernel, stride, padding, lead):
 
 @pytest.mark.parametrize("kernel,stride,padding,output_padding", CONVT_CASES)
 @pytest.mark.parametrize("lead", sorted(LEADS))
-def test_conv_transpose1d(kernel, stride, padding, output_padding, lead):
+def testconv_transpose1d_ref(kernel, stride, padding, output_padding, lead):
     b, outs = _conv_model(True)
     length = 6
     l_out = (length - 1) * stride - 2 * padding + (kernel - 1) + output_padding + 1
@@ -360,7 +333,7 @@ def test_conv_transpose1d(kernel, stride, padding, output_padding, lead):
     w, bias = f64(b.params[f"{name}.weight"]), f64(b.params[f"{name}.bias"])
     assert w.shape == (3, 4, kernel) and bias.shape == (4,)
     x = f64(b.inputs[f"x_{lead}"])
-    ref = _conv_transpose1d(x.reshape((-1, 3, length)), w, bias, stride, padding, output_padding)
+    ref = conv_transpose1d_ref(x.reshape((-1, 3, length)), w, bias, stride, padding, output_padding)
     out = outs[name]
     assert out.shape == x.shape[:-2] + (4, l_out)
     assert_close(out, ref.reshape(out.shape), CONV_TOL)
@@ -370,7 +343,7 @@ def test_conv_transpose1d_padding_beyond_kernel():
     # PyTorch: ConvTranspose1d(3, 4, kernel_size=2, stride=3, padding=2) on length 6 -> (6-1)*3 - 4 + 1 + 1 = 13.
     b = build([{"name": "up", "op": "conv_transpose1d", "input": "x", "out": "c:4", "kernel": 2,
                 "stride": 3, "padding": 2, "out_length": "len2"}], {"x": ["batch:B", "ch:3", "len:6"]}, "up")
-    ref = _conv_transpose1d(f64(b.inputs["x"]), f64(b.params["up.weight"]), f64(b.params["up.bias"]), 3, 2, 0)
+    ref = conv_transpose1d_ref(f64(b.inputs["x"]), f64(b.params["up.weight"]), f64(b.params["up.bias"]), 3, 2, 0)
     assert ref.shape[-1] == 13
     assert b.model.param_specs()[0][1] == [3, 4, 2]  # the spec is accepted
     assert_close(run(b)["y"], ref, CONV_TOL)
@@ -382,7 +355,7 @@ def test_conv_transpose1d_padding_beyond_kernel():
 def test_conv1d_on_sequences_near_the_kernel_length(length, kernel, stride, padding):
     b = build([{"name": "c", "op": "conv1d", "input": "x", "out": "c:4", "kernel": kernel, "stride": stride,
                 "padding": padding, "out_length": "len2"}], {"x": ["batch:B", "ch:3", f"len:{length}"]}, "c")
-    ref = _conv1d(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding)
+    ref = conv1d_ref(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding)
     out = run(b)["y"]
     assert out.shape == ref.shape
     assert_close(out, ref, CONV_TOL)
@@ -393,7 +366,7 @@ def test_conv_transpose1d_on_short_sequences(length, kernel, stride, padding, ou
     b = build([{"name": "c", "op": "conv_transpose1d", "input": "x", "out": "c:4", "kernel": kernel,
                 "stride": stride, "padding": padding, "output_padding": output_padding, "out_length": "len2"}],
               {"x": ["batch:B", "ch:3", f"len:{length}"]}, "c")
-    ref = _conv_transpose1d(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding,
+    ref = conv_transpose1d_ref(f64(b.inputs["x"]), f64(b.params["c.weight"]), f64(b.params["c.bias"]), stride, padding,
                             output_padding)
     out = run(b)["y"]
     assert out.shape == ref.shape

@@ -6,6 +6,9 @@ Checked:
     blocks with relative position encoding and grouped weights, mean pool and projection head; and that each
     batch element's embedding depends only on its own cloud.
   * dp3_pointnet: the DP3 PointNet encoder (per-point Linear-LN-ReLU stack, max pool, Linear + LayerNorm).
+  * unet: the policy's ConditionalUnet1D (diffusion_policy's, with DP3's FiLM condition): sinusoidal step
+    embedding and its MLP, Conv1d-GroupNorm-Mish blocks, FiLM scale and bias, residual 1x1 convs, the down,
+    mid and up paths with their skips, Downsample1d / Upsample1d and the final conv, over three levels.
   * dynamo3d: the PointNet features per frame, the causal inverse (latent actions) and forward
     (predictions) transformers of DynaMo rendered from those features (pre-LN ViT blocks, fused qkv), and
     the cosine prediction loss.
@@ -23,7 +26,7 @@ import numpy as np
 import pytest
 
 import afro
-from conftest import assert_close, random_params
+from conftest import assert_close, conv1d_ref, conv_transpose1d_ref, random_params
 
 TOL = 1e-4
 
@@ -247,6 +250,92 @@ def test_dp3_pointnet_matches_reference():
     assert z.shape == (3, 64)
     ref = pointnet_ref({k: f64(v) for k, v in params.items()}, f64(clouds), n_layers=3)
     assert_close(z, ref, TOL, "dp3_pointnet z")
+
+
+# ----------------------------------------------------------------------------------------------------
+# The policy's ConditionalUnet1D (diffusion_policy / DP3, FiLM scale and bias)
+# ----------------------------------------------------------------------------------------------------
+
+UNET_DIMS, UNET_KERNEL, UNET_GROUPS, UNET_EMBED = [8, 16, 32], 5, 2, 8
+UNET_CONFIG = f"down_dims = {UNET_DIMS}\nkernel = {UNET_KERNEL}\ngroups = {UNET_GROUPS}\nstep_embed = {UNET_EMBED}"
+
+
+def mish(x):
+    return x * np.tanh(np.logaddexp(0.0, x))
+
+
+def group_norm(x, w, b, groups, eps=1e-5):
+    """torch.nn.GroupNorm on [n, c, len]: statistics over each group's channels and all positions."""
+    n, c, length = x.shape
+    g = x.reshape(n, groups, c // groups * length)
+    g = (g - g.mean(-1, keepdims=True)) / np.sqrt(g.var(-1, keepdims=True) + eps)
+    return g.reshape(n, c, length) * w[None, :, None] + b[None, :, None]
+
+
+def unet_ref(p, sample, t, global_cond, down_dims, kernel, groups, step_embed):
+    """diffusion_policy's ConditionalUnet1D (DP3's `film` condition) written out: sample [n, horizon, act],
+    t [n], global_cond [n, g] -> the prediction [n, horizon, act]."""
+    half = step_embed // 2
+    freqs = np.exp(-math.log(1e4) * np.arange(half) / (half - 1))  # SinusoidalPosEmb: [sin, cos]
+    e = t[:, None] * freqs[None, :]
+    temb = np.concatenate([np.sin(e), np.cos(e)], -1)
+    temb = lin(p, "unet.diffusion_step_encoder.3", mish(lin(p, "unet.diffusion_step_encoder.1", temb)))
+    cond = np.concatenate([temb, global_cond], -1)
+
+    def conv(name, x, stride, padding):
+        return conv1d_ref(x, p[f"{name}.weight"], p[f"{name}.bias"], stride, padding)
+
+    def conv_block(pre, x):  # Conv1dBlock: Conv1d(k, padding k // 2) - GroupNorm - Mish
+        h = conv(f"{pre}.block.0", x, 1, kernel // 2)
+        return mish(group_norm(h, p[f"{pre}.block.1.weight"], p[f"{pre}.block.1.bias"], groups))
+
+    def res_block(pre, x):  # ConditionalResidualBlock1D with cond_predict_scale: FiLM out * scale + bias
+        out = conv_block(f"{pre}.blocks.0", x)
+        embed = lin(p, f"{pre}.cond_encoder.1", mish(cond))
+        c = out.shape[1]
+        out = embed[:, :c, None] * out + embed[:, c:, None]
+        out = conv_block(f"{pre}.blocks.1", out)
+        skip = conv(f"{pre}.residual_conv", x, 1, 0) if f"{pre}.residual_conv.weight" in p else x
+        return out + skip
+
+    x = sample.transpose(0, 2, 1)  # 'b h t -> b t h': channels are the action's
+    levels = len(down_dims)
+    h = []
+    for i in range(levels):  # two blocks, keep the skip, Downsample1d (Conv1d k3 s2 p1) but after the last
+        x = res_block(f"unet.down_modules.{i}.1", res_block(f"unet.down_modules.{i}.0", x))
+        h.append(x)
+        if i < levels - 1:
+            x = conv(f"unet.down_modules.{i}.2.conv", x, 2, 1)
+    for i in range(2):
+        x = res_block(f"unet.mid_modules.{i}", x)
+    for i in range(levels - 1):  # reversed(in_out[1:]): the first level's skip is never used
+        x = np.concatenate([x, h.pop()], axis=1)
+        x = res_block(f"unet.up_modules.{i}.1", res_block(f"unet.up_modules.{i}.0", x))
+        name = f"unet.up_modules.{i}.2.conv"  # Upsample1d: ConvTranspose1d(k4, s2, p1)
+        x = conv_transpose1d_ref(x, p[f"{name}.weight"], p[f"{name}.bias"], 2, 1, 0)
+    x = conv("unet.final_conv.1", conv_block("unet.final_conv.0", x), 1, 0)
+    return x.transpose(0, 2, 1)
+
+
+def test_conditional_unet1d_matches_reference():
+    m = afro.zoo("unet", UNET_CONFIG)
+    params = random_params(m, seed=12, scale=0.3)
+    shapes = {k: tuple(v.shape) for k, v in params.items()}
+    # The up path's first block takes the deepest level twice over (its output and its skip); the second
+    # level's skip joins the next, and the first level's is left unused, as in diffusion_policy.
+    assert shapes["unet.up_modules.0.0.blocks.0.block.0.weight"] == (16, 64, UNET_KERNEL)
+    assert shapes["unet.up_modules.1.0.blocks.0.block.0.weight"] == (8, 32, UNET_KERNEL)
+    assert "unet.up_modules.2.0.blocks.0.block.0.weight" not in shapes
+    rng = np.random.default_rng(13)
+    n = 3
+    inputs = {"sample": rng.standard_normal((n, 16, 4)).astype(np.float32),
+              "t": np.array([0, 37, 99], np.int32),
+              "global_cond": rng.standard_normal((n, 256)).astype(np.float32)}
+    pred = np.asarray(m.apply(params, inputs)["pred"])
+    assert pred.shape == (n, 16, 4)
+    ref = unet_ref({k: f64(v) for k, v in params.items()}, f64(inputs["sample"]), f64(inputs["t"]),
+                   f64(inputs["global_cond"]), UNET_DIMS, UNET_KERNEL, UNET_GROUPS, UNET_EMBED)
+    assert_close(pred, ref, TOL, "unet pred")
 
 
 # ----------------------------------------------------------------------------------------------------

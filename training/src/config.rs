@@ -101,6 +101,11 @@ pub struct DemosConfig {
     /// metaworld moves to each episode's goal), as the reference's OpenGL renderer draws them (`true`); our
     /// renderer otherwise draws geoms only (`false`). Physics is the same either way. MetaWorld only.
     pub render_sites: bool,
+    /// Record MetaWorld's scripted experts' actions clipped to [-1, 1], as the env executes them (`true`), or as
+    /// metaworld's `get_action` returns them (`false`: what the reference records, with gains of 10-25 often
+    /// several times past 1; the env clips before acting, so the episodes are the same). What the policy
+    /// learns to predict, and so its normaliser's range. MetaWorld only.
+    pub clip_actions: bool,
     /// Keep an episode when success held on at least this many steps (default: the task family's reference
     /// filter, 5 for MetaWorld, 10 for Adroit).
     pub min_success_steps: Option<usize>,
@@ -132,6 +137,7 @@ impl Default for DemosConfig {
             point_frame: afro_envs::PointFrame::World,
             retaining_wall: afro_envs::Scene::default().retaining_wall,
             render_sites: afro_envs::Scene::default().render_sites,
+            clip_actions: true,
             min_success_steps: None,
             seed: 0,
             steps: None,
@@ -681,6 +687,7 @@ mod tests {
         assert_eq!((r.demos.points, r.policy.eval_points), (1024, Some(512)));
         assert_eq!(r.demos.point_frame, afro_envs::PointFrame::Crop);
         assert!(!r.demos.retaining_wall && r.demos.render_sites, "the bundled MetaWorld's scene and renderer");
+        assert!(!r.demos.clip_actions, "the reference records metaworld's get_action unclipped");
         assert_eq!(r.pretrain.model.target_norm, afro_models::afro::TargetNorm::None);
         // The rest is the paper protocol's.
         assert_eq!((r.tasks.clone(), r.demos.episodes, r.pretrain.epochs), (paper.tasks, 25, paper.pretrain.epochs));
@@ -714,6 +721,12 @@ mod tests {
     }
 
     #[test]
+    fn demos_record_clipped_expert_actions_unless_told_otherwise() {
+        assert!(RunConfig::parse("", &[]).unwrap().demos.clip_actions);
+        assert!(!RunConfig::parse("", &["demos.clip_actions=false".into()]).unwrap().demos.clip_actions);
+    }
+
+    #[test]
     fn compute_selects_the_lowering_dtype() {
         let cfg = RunConfig::parse("compute = \"bf16\"\n", &[]).unwrap();
         assert_eq!(cfg.compute.options().compute, afro_dsl::DType::Bf16);
@@ -732,6 +745,7 @@ mod tests {
             ("demos.point_frame", "\"camera\""),
             ("demos.retaining_wall", "\"no\""),
             ("demos.render_sites", "1"),
+            ("demos.clip_actions", "\"raw\""),
         ] {
             let e = format!("{:#}", RunConfig::parse("", &[format!("{key}={value}")]).unwrap_err());
             let leaf = key.rsplit('.').next().unwrap();

@@ -5,7 +5,7 @@
 //! when complete (the writer renames at the end).
 
 use afro_data::{DatasetInfo, DatasetWriter, EpisodeInfo, Step};
-use afro_envs::rollout::{ExpertCollector, RolloutBatch};
+use afro_envs::rollout::{ExpertCollector, ExpertSource, RolloutBatch};
 use afro_envs::SimTask;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -32,6 +32,8 @@ pub struct DemoSettings {
     pub max_tries_per_episode: usize,
     /// The trained expert's file (required for Adroit tasks, refused for MetaWorld's scripted ones).
     pub expert: Option<PathBuf>,
+    /// Record the scripted expert's actions clipped to [-1, 1] (see `DemosConfig::clip_actions`).
+    pub clip_actions: bool,
 }
 
 /// The dataset metadata key that records whether the MetaWorld scene kept its retaining wall (absent in files
@@ -39,6 +41,9 @@ pub struct DemoSettings {
 pub const RETAINING_WALL_KEY: &str = "retaining_wall";
 /// The key that records whether the clouds saw MetaWorld's sites (absent in earlier files: they did not).
 pub const RENDER_SITES_KEY: &str = "render_sites";
+/// The key that records whether the actions are the expert's clipped to [-1, 1] (absent in earlier files:
+/// they are).
+pub const CLIP_ACTIONS_KEY: &str = "clip_actions";
 
 /// How making a demo set went; `afro run` keeps it beside the file (`TASK.json`) for runs that reuse the demos.
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -98,6 +103,12 @@ pub fn collect_on(
          --render-sites) change MetaWorld scenes only",
         task.name()
     );
+    anyhow::ensure!(
+        a.clip_actions || matches!(task, SimTask::MetaWorld(_)),
+        "`{}` is an Adroit task: demos.clip_actions = false (--raw-actions) records MetaWorld's scripted experts' \
+         actions before their clip; a trained expert acts inside [-1, 1]",
+        task.name()
+    );
     let min_success_steps = a.min_success_steps.unwrap_or_else(|| task.default_min_success_steps());
     let describe = afro_lowering::error::py_error(py);
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -106,10 +117,10 @@ pub fn collect_on(
     let started = std::time::Instant::now();
     let mesh = parallel.rollout_mesh(py);
     let clouds = afro_envs::rollout::Clouds { points: a.points, frame: a.frame, scene: a.scene };
-    let collector =
-        ExpertCollector::sharded(py, task.name(), a.batch, clouds, a.steps, mesh.as_ref(), a.expert.as_deref())
-            .map_err(describe)
-            .with_context(|| format!("building the MJX environment of `{}`", task.name()))?;
+    let expert = ExpertSource { file: a.expert.as_deref(), clip_actions: a.clip_actions };
+    let collector = ExpertCollector::sharded(py, task.name(), a.batch, clouds, a.steps, mesh.as_ref(), expert)
+        .map_err(describe)
+        .with_context(|| format!("building the MJX environment of `{}`", task.name()))?;
     let mut info =
         DatasetInfo::new(task.name(), a.seed, format!("afro demos {}", env!("CARGO_PKG_VERSION")), collector.dt);
     for (k, v) in collector.camera_info(py).map_err(describe)? {
@@ -124,6 +135,7 @@ pub fn collect_on(
     info.extra.insert("min_success_steps".into(), min_success_steps.to_string());
     info.extra.insert(RETAINING_WALL_KEY.into(), a.scene.retaining_wall.to_string());
     info.extra.insert(RENDER_SITES_KEY.into(), a.scene.render_sites.to_string());
+    info.extra.insert(CLIP_ACTIONS_KEY.into(), a.clip_actions.to_string());
     info.extra.insert("backend".into(), "mjx-warp".into());
     let mut writer = DatasetWriter::create(path, info)?;
     let bar = ProgressBar::new(a.episodes as u64);

@@ -47,6 +47,7 @@ pub fn ensure_demos(py: Python<'_>, cfg: &RunConfig, task: &str) -> anyhow::Resu
         min_success_steps: d.min_success_steps,
         max_tries_per_episode: 10,
         expert,
+        clip_actions: d.clip_actions,
     };
     let parallel = crate::stage::parallel(py, cfg)?;
     crate::stage::check_split(&parallel, "demos.batch (at most demos.episodes)", settings.batch)?;
@@ -239,11 +240,12 @@ fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
             d.point_frame.as_str()
         )));
     }
-    // Files from before the options were made in the default scene.
+    // Files from before the options were made in the default scene, with clipped actions.
     let before = afro_envs::Scene::default();
     for (key, before, want) in [
         (crate::demos::RETAINING_WALL_KEY, before.retaining_wall, d.retaining_wall),
         (crate::demos::RENDER_SITES_KEY, before.render_sites, d.render_sites),
+        (crate::demos::CLIP_ACTIONS_KEY, true, d.clip_actions),
     ] {
         let have = info.extra.get(key).map_or_else(|| before.to_string(), String::clone);
         if have != want.to_string() {
@@ -314,6 +316,12 @@ mod tests {
         let err = check_demos(&cfg, &data).unwrap_err().to_string();
         assert!(err.contains("render_sites = false but demos.render_sites = true"), "{err}");
         data.demos.info.extra.insert(crate::demos::RENDER_SITES_KEY.into(), "true".into());
+        check_demos(&cfg, &data).unwrap();
+        // Files without the key hold clipped actions.
+        cfg.demos.clip_actions = false;
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("clip_actions = true but demos.clip_actions = false"), "{err}");
+        data.demos.info.extra.insert(crate::demos::CLIP_ACTIONS_KEY.into(), "false".into());
         check_demos(&cfg, &data).unwrap();
         data.demos.info.camera.insert("frame".into(), "crop".into());
         let err = check_demos(&cfg, &data).unwrap_err().to_string();

@@ -14,6 +14,7 @@ agent_pos sizes, seconds per env step, the per-step success signal and the episo
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Any, Callable
 
@@ -129,16 +130,21 @@ class _QposOnly:
     qpos: jax.Array
 
 
-def expert_policy(task: str, expert=None) -> Callable[[jax.Array], jax.Array]:
+def expert_policy(task: str, expert=None, clip_actions: bool = True) -> Callable[[jax.Array], jax.Array]:
     """The per-environment expert obs [obs_size] -> action [nu] for `task`: MetaWorld's scripted expert (then
     `expert` must be None), or for Adroit `expert` itself (a jittable callable) or the policy saved at the path
-    `expert` (`afro_envs.trained_expert.load_expert`)."""
+    `expert` (`afro_envs.trained_expert.load_expert`). `clip_actions=False` gives the scripted expert's action
+    before the clip to [-1, 1] the env applies anyway (what metaworld's `get_action` returns, and what the
+    reference records); MetaWorld only, as trained experts act inside [-1, 1]."""
     if family(task) == METAWORLD:
         if expert is not None:
             raise ValueError(f"task `{task}` uses its scripted MetaWorld expert; `expert` is for Adroit tasks")
         from . import experts  # pylint: disable=import-outside-toplevel
 
-        return experts.EXPERTS[task]
+        return experts.EXPERTS[task] if clip_actions else functools.partial(experts.EXPERTS[task], clip=False)
+    if not clip_actions:
+        raise ValueError(f"Adroit task `{task}`: unclipped actions (clip_actions=False) are for MetaWorld's "
+                         "scripted experts; a trained expert acts inside [-1, 1]")
     if expert is None:
         raise ValueError(f"Adroit task `{task}` has no scripted expert: pass expert= a trained policy (a path for "
                          f"afro_envs.trained_expert.load_expert, or a callable obs -> action in [-1, 1])")

@@ -30,12 +30,14 @@ class ExpertCollector:
     """Rolls out the task's expert on `batch` environments for the task's episode cap (split over the data axis
     of `mesh` when given). `expert`: None for MetaWorld (its scripted expert); for Adroit a jittable callable
     obs [obs_size] -> action [nu] in [-1, 1], or a path for `afro_envs.trained_expert.load_expert` (see
-    `suite.expert_policy`). `retaining_wall`, `render_sites`: see `suite.build`."""
+    `suite.expert_policy`). `retaining_wall`, `render_sites`: see `suite.build`. `clip_actions=False` records
+    the scripted expert's actions before the env's clip to [-1, 1] (the env steps the same either way)."""
 
     def __init__(self, task: str, batch: int, points: int = 512, impl: str = "warp", steps: int | None = None,
                  mesh=None, expert=None, frame: str = WORLD, retaining_wall: bool = True,
-                 render_sites: bool = False):
-        policy = suite.expert_policy(task, expert)  # before the (slow) env build: a missing expert fails fast
+                 render_sites: bool = False, clip_actions: bool = True):
+        # Before the (slow) env build: a missing expert fails fast.
+        policy = suite.expert_policy(task, expert, clip_actions)
         local = sharding.local_batch(batch, mesh)
         sharding.check_render(mesh, points)
         # Each device steps its own `local` worlds (MJX-Warp sizes the contact pool for them).
