@@ -309,7 +309,7 @@ def _conv_model(transpose):
 
 @pytest.mark.parametrize("kernel,stride,padding", CONV_CASES)
 @pytest.mark.parametrize("lead", sorted(LEADS))
-def testconv1d_ref(kernel, stride, padding, lead):
+def test_conv1d(kernel, stride, padding, lead):
     b, outs = _conv_model(False)
     length = 11
     l_out = (length + 2 * padding - kernel) // stride + 1
@@ -325,7 +325,7 @@ def testconv1d_ref(kernel, stride, padding, lead):
 
 @pytest.mark.parametrize("kernel,stride,padding,output_padding", CONVT_CASES)
 @pytest.mark.parametrize("lead", sorted(LEADS))
-def testconv_transpose1d_ref(kernel, stride, padding, output_padding, lead):
+def test_conv_transpose1d(kernel, stride, padding, output_padding, lead):
     b, outs = _conv_model(True)
     length = 6
     l_out = (length - 1) * stride - 2 * padding + (kernel - 1) + output_padding + 1

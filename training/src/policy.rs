@@ -43,6 +43,10 @@ struct Identity<'a> {
     retaining_wall: bool,
     #[serde(skip_serializing_if = "is_false")]
     render_sites: bool,
+    /// Whether the demos' actions, which the policy learns to predict, are the clipped ones (the default, not
+    /// written) or metaworld's unclipped ones: remade demos of the other kind have the same name and frames.
+    #[serde(skip_serializing_if = "is_true")]
+    clip_actions: bool,
     policy: &'a PolicyStageConfig,
     model: &'a PolicyConfig,
 }
@@ -168,6 +172,7 @@ pub fn run(
         point_frame: cfg.demos.point_frame,
         retaining_wall: cfg.demos.retaining_wall,
         render_sites: cfg.demos.render_sites,
+        clip_actions: cfg.demos.clip_actions,
         policy: p,
         model: &pc,
     })?;
@@ -623,4 +628,44 @@ pub struct CheckpointEval {
     /// The seed of the evaluation episodes (the request's, else the run's `policy.eval_seed`).
     pub seed: u64,
     pub result: afro_envs::evaluate::EvalResult,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The policy identity for `cfg`'s demos switches, with everything else fixed.
+    fn identity_text(cfg: &RunConfig) -> String {
+        let method = cfg.method_config("dp3").unwrap();
+        toml::to_string(&Identity {
+            task: "dial-turn",
+            seed: 0,
+            compute: cfg.compute,
+            demos: "dial-turn.mcap".into(),
+            demo_frames: 5000,
+            method: &method,
+            encoder_from: None,
+            point_frame: cfg.demos.point_frame,
+            retaining_wall: cfg.demos.retaining_wall,
+            render_sites: cfg.demos.render_sites,
+            clip_actions: cfg.demos.clip_actions,
+            policy: &cfg.policy,
+            model: &cfg.policy.model,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn the_identity_names_the_demos_switches_only_where_they_are_not_the_default() {
+        let mut cfg = RunConfig::default();
+        let plain = identity_text(&cfg);
+        // Policies trained before the switches existed keep their identity, so they resume.
+        for key in ["retaining_wall", "render_sites", "clip_actions"] {
+            assert!(!plain.contains(key), "{key} in the default identity:\n{plain}");
+        }
+        cfg.demos.clip_actions = false;
+        let raw = identity_text(&cfg);
+        assert!(raw.contains("clip_actions = false"), "{raw}");
+        assert_ne!(raw, plain, "demos of unclipped actions train another policy");
+    }
 }
