@@ -51,6 +51,38 @@ struct Identity<'a> {
     model: &'a PolicyConfig,
 }
 
+impl<'a> Identity<'a> {
+    /// The identity of a policy trained under `cfg`: what comes from the config (compute, the demos' frame and
+    /// switches, the stage) is taken from it, so `run` and its tests build it alike.
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        cfg: &'a RunConfig,
+        task: &'a str,
+        seed: u64,
+        method: &'a MethodConfig,
+        demos: String,
+        demo_frames: usize,
+        encoder_from: Option<String>,
+        model: &'a PolicyConfig,
+    ) -> Self {
+        Identity {
+            task,
+            seed,
+            compute: cfg.compute,
+            demos,
+            demo_frames,
+            method,
+            encoder_from,
+            point_frame: cfg.demos.point_frame,
+            retaining_wall: cfg.demos.retaining_wall,
+            render_sites: cfg.demos.render_sites,
+            clip_actions: cfg.demos.clip_actions,
+            policy: &cfg.policy,
+            model,
+        }
+    }
+}
+
 fn is_true(b: &bool) -> bool {
     *b
 }
@@ -161,21 +193,9 @@ pub fn run(
         }
         None => None,
     };
-    let identity = toml::to_string(&Identity {
-        task,
-        seed,
-        compute: cfg.compute,
-        demos: crate::pretrain::file_name(demos_path),
-        demo_frames: demos.frames(),
-        method,
-        encoder_from: encoder_identity,
-        point_frame: cfg.demos.point_frame,
-        retaining_wall: cfg.demos.retaining_wall,
-        render_sites: cfg.demos.render_sites,
-        clip_actions: cfg.demos.clip_actions,
-        policy: p,
-        model: &pc,
-    })?;
+    let demos_name = crate::pretrain::file_name(demos_path);
+    let identity =
+        toml::to_string(&Identity::new(cfg, task, seed, method, demos_name, demos.frames(), encoder_identity, &pc))?;
     let started = Instant::now();
     let eval_path = dir.join("eval.jsonl");
     let start = stage::start(dir, "policy", &identity)?;
@@ -637,22 +657,9 @@ mod tests {
     /// The policy identity for `cfg`'s demos switches, with everything else fixed.
     fn identity_text(cfg: &RunConfig) -> String {
         let method = cfg.method_config("dp3").unwrap();
-        toml::to_string(&Identity {
-            task: "dial-turn",
-            seed: 0,
-            compute: cfg.compute,
-            demos: "dial-turn.mcap".into(),
-            demo_frames: 5000,
-            method: &method,
-            encoder_from: None,
-            point_frame: cfg.demos.point_frame,
-            retaining_wall: cfg.demos.retaining_wall,
-            render_sites: cfg.demos.render_sites,
-            clip_actions: cfg.demos.clip_actions,
-            policy: &cfg.policy,
-            model: &cfg.policy.model,
-        })
-        .unwrap()
+        let identity =
+            Identity::new(cfg, "dial-turn", 0, &method, "dial-turn.mcap".into(), 5000, None, &cfg.policy.model);
+        toml::to_string(&identity).unwrap()
     }
 
     #[test]
