@@ -12,6 +12,38 @@ pub struct EvalResult {
     pub success: Vec<bool>,
     /// The first step after which the task's success signal held (0-based), -1 if never.
     pub first_success: Vec<i64>,
+    /// Where the task has one (MetaWorld: the distance its success thresholds, metaworld's obj_to_target), how
+    /// far each episode was from the goal.
+    pub goal_distance: Option<GoalDistances>,
+}
+
+/// Per episode, the task's goal distance (metres) after the reset, its smallest value over the counted steps and
+/// its value after the last one: a failure that never moved the object has `closest` near `start`.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct GoalDistances {
+    pub start: Vec<f32>,
+    pub closest: Vec<f32>,
+    #[serde(rename = "final")]
+    pub last: Vec<f32>,
+}
+
+impl GoalDistances {
+    const KEYS: [&'static str; 3] = ["goal_distance_start", "goal_distance_closest", "goal_distance_final"];
+
+    fn columns(&mut self) -> [&mut Vec<f32>; 3] {
+        [&mut self.start, &mut self.closest, &mut self.last]
+    }
+}
+
+/// The median of `values` (None for none), the mean of the middle two for an even count.
+fn median(mut values: Vec<f32>) -> Option<f64> {
+    values.sort_by(f32::total_cmp);
+    let n = values.len();
+    match n {
+        0 => None,
+        _ if n % 2 == 1 => Some(values[n / 2] as f64),
+        _ => Some((values[n / 2 - 1] as f64 + values[n / 2] as f64) / 2.0),
+    }
 }
 
 impl EvalResult {
@@ -29,6 +61,15 @@ impl EvalResult {
             return 0.0;
         }
         self.successes() as f64 / self.success.len() as f64
+    }
+
+    /// Over the failed episodes, the median goal distance at the start and the median closest distance (None
+    /// without goal distances or failures).
+    pub fn failed_medians(&self) -> Option<(f64, f64)> {
+        let g = self.goal_distance.as_ref()?;
+        let failed =
+            |v: &[f32]| -> Vec<f32> { v.iter().zip(&self.success).filter(|(_, &s)| !s).map(|(&d, _)| d).collect() };
+        Some((median(failed(&g.start))?, median(failed(&g.closest))?))
     }
 }
 
@@ -188,6 +229,20 @@ impl PolicyEvaluator {
             }
             out.success.extend_from_slice(&success[..keep]);
             out.first_success.extend_from_slice(&first_success[..keep]);
+            if d.contains(GoalDistances::KEYS[0])? {
+                let g = out.goal_distance.get_or_insert_with(GoalDistances::default);
+                for (key, column) in GoalDistances::KEYS.into_iter().zip(g.columns()) {
+                    let v: Vec<f32> = item(&d, key)?.call_method0("tolist")?.extract()?;
+                    if v.len() < keep {
+                        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                            "evaluate returned {} values of `{key}`, expected {}",
+                            v.len(),
+                            self.batch
+                        )));
+                    }
+                    column.extend_from_slice(&v[..keep]);
+                }
+            }
             first += self.batch;
         }
         Ok(out)
@@ -200,14 +255,39 @@ fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
 
 #[cfg(test)]
 mod tests {
-    use super::EvalResult;
+    use super::{EvalResult, GoalDistances};
 
     #[test]
     fn success_rate_counts_successful_episodes() {
-        let r = EvalResult { success: vec![true, false, true, true], first_success: vec![3, -1, 0, 199] };
+        let r = EvalResult {
+            success: vec![true, false, true, true],
+            first_success: vec![3, -1, 0, 199],
+            goal_distance: None,
+        };
         assert_eq!((r.episodes(), r.successes()), (4, 3));
         assert!((r.success_rate() - 0.75).abs() < 1e-12);
         assert_eq!(EvalResult::default().success_rate(), 0.0);
+        assert_eq!(r.failed_medians(), None);
+    }
+
+    #[test]
+    fn failed_medians_take_only_the_failed_episodes() {
+        let r = EvalResult {
+            success: vec![false, true, false, false, true],
+            first_success: vec![-1, 10, -1, -1, 20],
+            goal_distance: Some(GoalDistances {
+                start: vec![0.5, 9.0, 0.25, 0.75, 9.0],
+                closest: vec![0.5, 0.0, 0.125, 0.25, 0.0],
+                last: vec![0.5; 5],
+            }),
+        };
+        // failed: episodes 0, 2, 3 -> starts 0.5, 0.25, 0.75 (median 0.5), closest 0.5, 0.125, 0.25 (median 0.25)
+        assert_eq!(r.failed_medians(), Some((0.5, 0.25)));
+        let two = EvalResult { success: vec![false, true, false, true, true], ..r.clone() };
+        // failed: episodes 0, 2 -> the mean of the middle two
+        assert_eq!(two.failed_medians(), Some((0.375, 0.3125)));
+        let none_failed = EvalResult { success: vec![true; 5], ..r };
+        assert_eq!(none_failed.failed_medians(), None);
     }
 
     /// End to end through the embedded interpreter: 3 episodes in batches of 2 (the second batch cut to one).
@@ -235,6 +315,11 @@ mod tests {
             for (s, f) in r.success.iter().zip(&r.first_success) {
                 assert_eq!(*s, *f >= 0);
                 assert!(*f < 10);
+            }
+            let g = r.goal_distance.as_ref().expect("MetaWorld tasks report goal distances");
+            assert_eq!((g.start.len(), g.closest.len(), g.last.len()), (3, 3, 3));
+            for i in 0..3 {
+                assert!(g.closest[i] <= g.last[i] && g.start[i] > 0.0, "episode {i}: {g:?}");
             }
             Ok(())
         })

@@ -167,7 +167,8 @@ pub struct EvalArgs {
     #[arg(long)]
     pub online: bool,
     /// Also write the result to FILE as one JSON object (checkpoint, task, DDIM update, parameters, seed, episodes,
-    /// successes, success_rate, seconds, and per episode its success and the first step it held), for scripts.
+    /// successes, success_rate, seconds, and per episode its success, the first step it held and, for MetaWorld,
+    /// `goal_distance`: the task's distance to its goal at the start, closest and final, in metres), for scripts.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
 }
@@ -201,14 +202,15 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         let r = &e.result;
         let seconds = t0.elapsed().as_secs_f64();
         println!(
-            "{}: {} success {:.1}% ({}/{}) in {seconds:.0} s, acting with DDIM update {} and the {} parameters",
+            "{}: {} success {:.1}% ({}/{}) in {seconds:.0} s, acting with DDIM update {} and the {} parameters{}",
             a.checkpoint.display(),
             e.task,
             100.0 * r.success_rate(),
             r.successes(),
             r.episodes(),
             e.ddim_update.name(),
-            e.parameters
+            e.parameters,
+            afro_training::policy::failed_summary(r)
         );
         if let Some(path) = &a.json {
             let record = serde_json::json!({
@@ -223,6 +225,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
                 "seconds": seconds,
                 "success": r.success,
                 "first_success": r.first_success,
+                "goal_distance": r.goal_distance,
             });
             afro_data::write_atomic(path, format!("{record:#}\n").as_bytes())
                 .with_context(|| format!("--json {}", path.display()))?;

@@ -8,6 +8,8 @@ behaviour is picked by a traced parameter, so the evaluator compiles once for th
   t - 1 and t (t = 0: repeated), as an independent replay of the executed actions through the env measures;
 - the point clouds the policy saw (captured by a host callback) are finite, in the reference crop box, and the
   renderer's output at those steps of the replay, normalised;
+- the goal distances each episode reports (start, closest, final) are those of the replay's states, the observed
+  dial to the goal;
 - mode 2: a constant normalised action comes back exactly de-normalised; new params and norm values do not
   recompile; episode `first + i` does not depend on the batch it runs in.
 """
@@ -105,6 +107,11 @@ def history_run(ev):
     needed = {max(t + k, 0) for t in call_starts() for k in range(-OBS + 1, 1)}
     state = reset(episode_keys(SEED, 0, BATCH))
     ap, pcs = [], {}
+
+    def dial_to_goal(state):
+        return np.linalg.norm(np.asarray(state.obs[:, 4:7]) - np.asarray(state.info["goal"]), axis=-1)
+
+    dists = [dial_to_goal(state)]
     for t in range(STEPS):
         d = state.pipeline_state
         ap.append(np.concatenate([np.asarray(d.xpos[:, hand]), np.asarray(d.site_xpos[:, right]),
@@ -112,7 +119,8 @@ def history_run(ev):
         if t in needed:
             pcs[t] = np.asarray(render(d))
         state = step(state, jnp.asarray(out["executed_actions"][:, t]))
-    return out, captured, np.stack(ap, 1), pcs
+        dists.append(dial_to_goal(state))
+    return out, captured, np.stack(ap, 1), pcs, np.stack(dists, 1)
 
 
 def test_rejects_a_horizon_too_short_for_the_executed_chunk():
@@ -143,7 +151,7 @@ def test_executes_predictions_1_to_9_of_each_call_denormalised_and_cut(ev):
 
 
 def test_policy_sees_the_normalised_agent_pos_of_steps_t_minus_1_and_t(history_run):
-    out, captured, ap_replay, _ = history_run
+    out, captured, ap_replay, _, _ = history_run
     # The recorded agent_pos is the replay's (the env's state before each action).
     np.testing.assert_allclose(out["agent_pos"], ap_replay, atol=1e-4)
     scale, offset = AP_NORM
@@ -163,7 +171,7 @@ def test_policy_sees_the_normalised_agent_pos_of_steps_t_minus_1_and_t(history_r
 
 
 def test_point_clouds_are_the_renderers_at_the_observed_steps(ev, history_run):
-    _, captured, _, pcs = history_run
+    _, captured, _, pcs, _ = history_run
     scale, offset = PC_NORM
     cam = ev.camera
     rot, lo, hi = np.asarray(cam.crop_rotation), np.asarray(cam.crop_min), np.asarray(cam.crop_max)
@@ -181,6 +189,14 @@ def test_point_clouds_are_the_renderers_at_the_observed_steps(ev, history_run):
         ref = local @ rot.T
         assert np.all((ref >= lo - 1e-4) & (ref <= hi + 1e-4))
         assert np.ptp(world[..., 2]) > 0.05, "points spread over the scene"
+
+
+def test_goal_distances_are_the_replayed_episodes_start_closest_and_final(history_run):
+    out, _, _, _, dists = history_run  # dists [B, 1 + STEPS]: after the reset, then after each step
+    np.testing.assert_allclose(out["goal_distance_start"], dists[:, 0], atol=1e-5)
+    np.testing.assert_allclose(out["goal_distance_closest"], dists[:, 1:].min(1), atol=1e-5)
+    np.testing.assert_allclose(out["goal_distance_final"], dists[:, -1], atol=1e-5)
+    assert np.all(dists[:, 0] > 0.07), "the dial starts outside its success radius"
 
 
 def test_constant_action_round_trips_the_norm_without_recompiling(ev):

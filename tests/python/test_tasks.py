@@ -11,7 +11,9 @@ Per task:
   poses, object placement and first observation;
 - observation parity: metaworld's state mirrored into the task's model gives metaworld's observation;
 - success parity: along a rollout of metaworld's env driven by the JAX expert, the TaskDef's success equals
-  metaworld's `info["success"]` at every step (for stick-push this exercises the contact sensors).
+  metaworld's `info["success"]` at every step (for stick-push this exercises the contact sensors), and its goal
+  distance metaworld's `info["obj_to_target"]` (stick-pull: the distance its success thresholds, the thermos
+  handle to the target; its obj_to_target is taken 5 cm further in x).
 One end-to-end MJX test (impl 'warp' on the CPU; the first compile takes minutes, kernels are cached in
 ~/.cache/warp) resets and steps a batch of two tasks with movable bodies / contact sensors.
 
@@ -122,6 +124,9 @@ class Ours:
 
     def success(self, obs, info) -> bool:
         return bool(self.task.success(self.scene, jnp.asarray(obs), self.d, info))
+
+    def goal_distance(self, obs, info) -> float:
+        return float(self.task.goal_distance(self.scene, jnp.asarray(obs), self.d, info))
 
     def mirror(self, env) -> None:
         """Put metaworld's state into our data: joints, controls, mocap, the poses of the static bodies metaworld
@@ -306,7 +311,12 @@ def test_success_parity_along_expert_rollouts(task):
             with jax.enable_x64(True):
                 got = o.obs(prev, info["goal"])
                 ok = o.success(got, info)
+                dist = o.goal_distance(got, info)
             prev = got[:18]
+            want_dist = (np.linalg.norm(obs[11:14] - env._target_pos) if task == "stick-pull"
+                         else mw_info["obj_to_target"])
+            if abs(dist - want_dist) > OBS_ATOL:
+                problems.append(f"seed {seed} step {t}: goal distance ours {dist:.5f}, metaworld {want_dist:.5f}")
             if (msg := _obs_mismatch(got, obs)):
                 problems.append(f"seed {seed} step {t}: {msg}")
             if ok != bool(mw_info["success"]):

@@ -12,7 +12,7 @@ use crate::policy_ema;
 use crate::stage::{self, Start};
 use crate::windows::{PolicyBatch, PolicyBatchShapes, PolicySampler};
 use afro_dsl::ParamGroup;
-use afro_envs::evaluate::PolicyEvaluator;
+use afro_envs::evaluate::{EvalResult, GoalDistances, PolicyEvaluator};
 use afro_lowering::{Model, TrainStep};
 use afro_models::policy::{policy_objective, policy_sampler, EncoderMode, PolicyConfig};
 use anyhow::{bail, Context};
@@ -98,6 +98,26 @@ pub struct Evaluation {
     pub successes: usize,
     pub episodes: usize,
     pub seconds: f64,
+    /// Per episode, the task's goal distance at the start, closest and final (metres, to 0.1 mm), where the task
+    /// has one: how near the failed episodes came.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal_distance: Option<GoalDistances>,
+}
+
+/// `g` to 0.1 mm, so the evaluation log stays readable.
+fn rounded(g: &GoalDistances) -> GoalDistances {
+    let r = |v: &[f32]| v.iter().map(|x| (x * 1e4).round() / 1e4).collect();
+    GoalDistances { start: r(&g.start), closest: r(&g.closest), last: r(&g.last) }
+}
+
+/// ", failed episodes: closest X of Y m (medians)" where the evaluation has goal distances and failures.
+pub fn failed_summary(result: &EvalResult) -> String {
+    match result.failed_medians() {
+        Some((start, closest)) => {
+            format!(", failed episodes: closest {closest:.3} m to the goal from {start:.3} m (medians)")
+        }
+        None => String::new(),
+    }
 }
 
 pub struct Outcome {
@@ -390,16 +410,18 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
             successes: result.successes(),
             episodes: result.episodes(),
             seconds: t0.elapsed().as_secs_f64(),
+            goal_distance: result.goal_distance.as_ref().map(rounded),
         };
         let rec = serde_json::to_value(&e)?.as_object().cloned().unwrap_or_default();
         self.eval_log.write(&rec)?;
         end.bar.println(format!(
-            "policy {}: epoch {done} success {:.0}% ({}/{}), evaluation {:.0} s",
+            "policy {}: epoch {done} success {:.0}% ({}/{}), evaluation {:.0} s{}",
             self.task,
             100.0 * e.success_rate,
             e.successes,
             e.episodes,
-            e.seconds
+            e.seconds,
+            failed_summary(&result)
         ));
         if e.success_rate > self.best {
             self.best = e.success_rate;
@@ -519,6 +541,7 @@ pub fn read_evaluations(path: &Path) -> anyhow::Result<Vec<Evaluation>> {
             successes: num(r, "successes") as usize,
             episodes: num(r, "episodes") as usize,
             seconds: num(r, "seconds"),
+            goal_distance: None, // not needed by the readers (the summary and the report)
         })
         .collect())
 }
@@ -647,7 +670,7 @@ pub struct CheckpointEval {
     pub parameters: &'static str,
     /// The seed of the evaluation episodes (the request's, else the run's `policy.eval_seed`).
     pub seed: u64,
-    pub result: afro_envs::evaluate::EvalResult,
+    pub result: EvalResult,
 }
 
 #[cfg(test)]

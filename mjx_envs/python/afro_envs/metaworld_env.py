@@ -97,6 +97,11 @@ class Reset:
     zero_qvel: tuple[int, ...] = ()
 
 
+def object_to_goal(s: Scene, obs: jax.Array, d, info: dict) -> jax.Array:
+    """The observed (first) object's distance to the goal: what most tasks' success thresholds."""
+    return jnp.linalg.norm(obs[4:7] - info["goal"])
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskDef:
     """One MetaWorld task: its scene, reset distribution, objects in the observation and success test."""
@@ -113,6 +118,10 @@ class TaskDef:
     objects: Callable[[Scene, Any], tuple[jax.Array, jax.Array]]
     # (scene, obs [39], data, info) -> bool
     success: Callable[[Scene, jax.Array, Any, dict], jax.Array]
+    # (scene, obs [39], data, info) -> the distance the task's success thresholds (metaworld's
+    # info["obj_to_target"]), reported as metrics["goal_distance"] so evaluations can say how close a failed
+    # episode came. Default: the observed object to the goal.
+    goal_distance: Callable[[Scene, jax.Array, Any, dict], jax.Array] = object_to_goal
     mocap_low: tuple[float, float, float] | None = None
     mocap_high: tuple[float, float, float] | None = None
     goal_low: tuple[float, float, float] = (-np.inf, -np.inf, -np.inf)
@@ -312,7 +321,7 @@ class MetaWorldEnv(Env):
         info["prev_obs"] = current
         success = self.task.success(self.scene, obs, d, info).astype(jnp.float32)
         zero = jnp.zeros(())
-        return State(d, obs, success, zero, {"success": success}, info)
+        return State(d, obs, success, zero, self._metrics(success, obs, d, info), info)
 
     def step(self, state: State, action: jax.Array) -> State:
         a = jnp.clip(action, -1.0, 1.0)
@@ -331,7 +340,12 @@ class MetaWorldEnv(Env):
         info = {**state.info, "prev_obs": current}
         success = self.task.success(self.scene, obs, d, info).astype(jnp.float32)
         # The reward is the success indicator: metaworld's shaped rewards are not reproduced (see the README).
-        return state.replace(pipeline_state=d, obs=obs, reward=success, metrics={"success": success}, info=info)
+        return state.replace(pipeline_state=d, obs=obs, reward=success, metrics=self._metrics(success, obs, d, info),
+                             info=info)
+
+    def _metrics(self, success, obs, d, info) -> dict:
+        dist = self.task.goal_distance(self.scene, obs, d, info).astype(jnp.float32)
+        return {"success": success, "goal_distance": dist}
 
     # -- observation ----------------------------------------------------------------------------------------
 

@@ -4,11 +4,12 @@ agent_pos sizes, seconds per env step, the per-step success signal and the episo
 
 - MetaWorld (`tasks.TASKS`): agent_pos 9-d (hand position, right and left finger sites), action 4-d, success =
   metrics['success']; an episode succeeds if success holds after any step (DP3/AFRO's MetaWorld rule); the
-  camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`).
+  camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`);
+  metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target).
 - Adroit (`adroit_env.TASKS`): agent_pos door qpos[4:-2], pen qpos[:-6] (24-d each); action = nu (door 28, pen 24);
   success = metrics['goal_achieved']; an episode succeeds if the goal is achieved at its final step (the
   reference's Adroit rule); the camera is `adroit_env.camera_for(task)`; there is no scripted expert (a trained
-  policy is passed in).
+  policy is passed in); no goal distance.
 """
 
 from __future__ import annotations
@@ -64,10 +65,15 @@ class Suite:
     rule: str  # ANY | FINAL
     agent_pos: Callable[[Any], jax.Array]  # batched pipeline data -> [B, agent_pos_dim]
     success_key: str  # the metric holding the per-step success signal
+    distance_key: str | None = None  # the metric holding the distance the success thresholds, if the task has one
 
     def step_success(self, state) -> jax.Array:
         """[B] float: the task's success signal after the step that produced `state`."""
         return state.metrics[self.success_key]
+
+    def goal_distance(self, state) -> jax.Array | None:
+        """[B] float: how far the task is from its success threshold's side after `state` (None: no distance)."""
+        return None if self.distance_key is None else state.metrics[self.distance_key]
 
     def episode_success(self, flags: jax.Array) -> jax.Array:
         """Episode success from per-step flags [T, B] (bool) by the task's rule."""
@@ -111,7 +117,7 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
             return jnp.concatenate([d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]], -1)
 
         return Suite(task, fam, env, camera, float(env.mj_model.opt.timestep) * FRAME_SKIP, env.task.max_steps,
-                     env.action_size, 9, ANY, agent_pos, "success")
+                     env.action_size, 9, ANY, agent_pos, "success", "goal_distance")
     unknown = set(reward_options) - {"door_approach_weight"}
     if unknown:
         raise KeyError(f"unknown reward options {sorted(unknown)} (known: door_approach_weight)")

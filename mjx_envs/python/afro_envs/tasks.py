@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from .metaworld_env import Reset, Scene, TaskDef, first_valid, rotmat_to_quat_xyzw, uniform
+from .metaworld_env import Reset, Scene, TaskDef, first_valid, object_to_goal, rotmat_to_quat_xyzw, uniform
 from .registry import DIFFICULTY
 
 # metaworld's hand limits shared by most v3 envs.
@@ -168,7 +168,7 @@ def _near_goal(radius: float):
     """Success = the observed object within `radius` of the goal."""
 
     def success(s: Scene, obs, d, info):
-        return jnp.linalg.norm(obs[4:7] - info["goal"]) <= radius
+        return object_to_goal(s, obs, d, info) <= radius
 
     return success
 
@@ -195,10 +195,6 @@ def _push_reset(s: Scene, key, qpos0, mocap0) -> Reset:
     return Reset(qpos=_set_free_body(s, qpos0, "objjoint", obj), goal=goal, extra={"obj_init_pos": obj})
 
 
-def _push_success(s: Scene, obs, d, info):
-    return jnp.linalg.norm(obs[4:7] - info["goal"]) <= 0.05
-
-
 PUSH = TaskDef(
     name="push",
     xml="sawyer_xyz/sawyer_push_v3.xml",
@@ -209,7 +205,7 @@ PUSH = TaskDef(
     goal_high=_PUSH_GOAL[1],
     reset=_push_reset,
     objects=_body_pos_geom_quat("obj", "objGeom"),
-    success=_push_success,
+    success=_near_goal(0.05),
     difficulty=DIFFICULTY["push"],
 )
 
@@ -263,8 +259,12 @@ def _handle_objects(s: Scene, d):
     return d.site_xpos[s.site("handleStart")], jnp.zeros(4)  # metaworld observes no orientation here
 
 
+def _handle_to_goal(s: Scene, obs, d, info):
+    return jnp.abs(obs[6] - info["goal"][2])  # the handle's height against the goal's
+
+
 def _handle_press_success(s: Scene, obs, d, info):
-    return jnp.abs(obs[6] - info["goal"][2]) <= 0.02  # pressed: the handle's height within 2 cm of the goal's
+    return _handle_to_goal(s, obs, d, info) <= 0.02  # pressed: within 2 cm of the goal's height
 
 
 HANDLE_PRESS = TaskDef(
@@ -278,6 +278,7 @@ HANDLE_PRESS = TaskDef(
     reset=SampledReset(low=(-0.1, 0.8, -0.001), high=(0.1, 0.9, 0.001), place=_handle_press_place),
     objects=_handle_objects,
     success=_handle_press_success,
+    goal_distance=_handle_to_goal,
     movable_bodies=("box",),
     difficulty=DIFFICULTY["handle-press"],
     target_site=None,  # metaworld moves no site to its target here
@@ -408,9 +409,13 @@ def _peg_insert_objects(s: Scene, d):
     return d.site_xpos[g], rotmat_to_quat_xyzw(d.site_xmat[g].reshape(3, 3))
 
 
-def _peg_insert_success(s: Scene, obs, d, info):
+def _peg_head_to_goal(s: Scene, obs, d, info):
     head = d.site_xpos[s.site("pegHead")]
-    return jnp.linalg.norm((head - info["goal"]) * jnp.array([1.0, 2.0, 2.0])) <= 0.07
+    return jnp.linalg.norm((head - info["goal"]) * jnp.array([1.0, 2.0, 2.0]))  # y and z weigh twice
+
+
+def _peg_insert_success(s: Scene, obs, d, info):
+    return _peg_head_to_goal(s, obs, d, info) <= 0.07
 
 
 PEG_INSERT_SIDE = TaskDef(
@@ -425,6 +430,7 @@ PEG_INSERT_SIDE = TaskDef(
                        place=_peg_insert_place, valid=_apart(0.1)),
     objects=_peg_insert_objects,
     success=_peg_insert_success,
+    goal_distance=_peg_head_to_goal,
     movable_bodies=("box",),
     difficulty=DIFFICULTY["peg-insert-side"],
 )
@@ -607,11 +613,15 @@ def _stick_objects(thermos_shift):
     return objects
 
 
+def _thermos_to_goal(s: Scene, obs, d, info):
+    return jnp.linalg.norm(obs[11:14] - info["goal"])  # the thermos (the second observed object)
+
+
 def _stick_pull_success(s: Scene, obs, d, info):
     handle, end = obs[11:14], d.site_xpos[s.site("stick_end")]
     # The stick's end is in the thermos's handle: past it in x, within 4 cm in y and 6 cm in z.
     inserted = (end[0] >= handle[0]) & (jnp.abs(end[1] - handle[1]) <= 0.04) & (jnp.abs(end[2] - handle[2]) <= 0.06)
-    return (jnp.linalg.norm(handle - info["goal"]) <= 0.12) & inserted
+    return (_thermos_to_goal(s, obs, d, info) <= 0.12) & inserted
 
 
 def _stick_push_success(s: Scene, obs, d, info):
@@ -620,7 +630,7 @@ def _stick_push_success(s: Scene, obs, d, info):
     left = d.sensordata[_sensor_adr(s, "leftpad_stick")] > 0
     right = d.sensordata[_sensor_adr(s, "rightpad_stick")] > 0
     grasped = left & right & (obs[3] > 0) & (obs[6] - 0.01 > info["stick_init_pos"][2])
-    return grasped & (jnp.linalg.norm(obs[11:14] - info["goal"]) <= 0.12)
+    return grasped & (_thermos_to_goal(s, obs, d, info) <= 0.12)
 
 
 STICK_PULL = TaskDef(
@@ -635,6 +645,7 @@ STICK_PULL = TaskDef(
                        place=_stick_pull_place, valid=_apart(0.1)),
     objects=_stick_objects((0.0, 0.0, 0.0)),
     success=_stick_pull_success,
+    goal_distance=_thermos_to_goal,
     difficulty=DIFFICULTY["stick-pull"],
 )
 
@@ -650,6 +661,7 @@ STICK_PUSH = TaskDef(
                        place=_stick_push_place, valid=_apart(0.1)),
     objects=_stick_objects(_THERMOS_SHIFT),
     success=_stick_push_success,
+    goal_distance=_thermos_to_goal,
     contact_sensors=(("leftpad_stick", "leftpad_geom", "objGeom"), ("rightpad_stick", "rightpad_geom", "objGeom")),
     difficulty=DIFFICULTY["stick-push"],
 )

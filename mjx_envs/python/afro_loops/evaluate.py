@@ -10,7 +10,10 @@ policy predicts `horizon` actions; predictions [obs_steps - 1, obs_steps - 1 + a
 clipped to [-1, 1] as both families' environments do. The episode runs for `max_steps` env steps (the task's
 cap by default; the last chunk is cut there). Success follows the task's rule (`suite`): MetaWorld, success
 after any step; Adroit, goal_achieved after the final step. `first_success` is the first step with the task's
-success signal (0-based: after executing action t), -1 if none.
+success signal (0-based: after executing action t), -1 if none. Where the task has a goal distance (MetaWorld:
+the distance its success thresholds, `suite`), each episode also reports it at the start, its smallest value over
+the counted steps and its value after the last one, so a failure can be told apart: the object never moved, or
+it came close and missed.
 
 Policy interface (inputs and outputs normalised; A = the task's action size, S = its agent_pos size):
 
@@ -192,6 +195,8 @@ class PolicyEvaluator:
         rec = {"action": action, "agent_pos": self.agent_pos(state.pipeline_state)} if self.record else {}
         state = self.venv.step(state, action)
         rec["success"] = self.suite.step_success(state) > 0.5  # per step; the episode rule is applied at the end
+        if (dist := self.suite.goal_distance(state)) is not None:
+            rec["goal_distance"] = dist
         if render:
             state, ob = self.observe(state)
             hist = jax.tree.map(lambda h, o: jnp.concatenate([h[:, 1:], o[:, None]], 1), hist, ob)
@@ -240,6 +245,10 @@ class PolicyEvaluator:
                                 self.obs_steps)  # [max_steps, B]
         first = jnp.where(flags.any(0), jnp.argmax(flags, 0), -1).astype(jnp.int32)
         out = {"success": self.suite.episode_success(flags), "first_success": first}
+        if "goal_distance" in rec:
+            dist = rec["goal_distance"]  # [max_steps, B]
+            out.update(goal_distance_start=self.suite.goal_distance(state), goal_distance_closest=dist.min(0),
+                       goal_distance_final=dist[-1])
         if self.record:
             out.update(executed_actions=jnp.swapaxes(rec["action"], 0, 1),
                        agent_pos=jnp.swapaxes(rec["agent_pos"], 0, 1), step_success=jnp.swapaxes(flags, 0, 1))
@@ -256,7 +265,8 @@ class PolicyEvaluator:
 
     def evaluate(self, act_fn: ActFn, params, norm: dict | None, seed: int, first: int = 0) -> dict[str, np.ndarray]:
         """Episodes first .. first + batch - 1 of `seed` under the policy. Returns numpy arrays: `success` [batch]
-        bool (the task's rule), `first_success` [batch] int64 (-1: never), and with record=True
+        bool (the task's rule), `first_success` [batch] int64 (-1: never), where the task has a goal distance
+        `goal_distance_start`, `goal_distance_closest` and `goal_distance_final` [batch] float32, and with record=True
         `executed_actions` [batch, max_steps, A] (after clipping) and `agent_pos` [batch, max_steps, S] (before
         each action), float32, and `step_success` [batch, max_steps] bool (the signal after each action)."""
         keys = sharding.shard_keys(episode_keys(seed, first, self.batch), self.mesh)
@@ -264,6 +274,7 @@ class PolicyEvaluator:
         out = self._run(act_fn, params, prepare_norm(norm, self.agent_pos_dim, self.action_dim), keys,
                         _policy_base(seed, first))
         res = {"success": np.asarray(out["success"], bool), "first_success": np.asarray(out["first_success"], np.int64)}
+        res.update({k: np.asarray(v, np.float32) for k, v in out.items() if k.startswith("goal_distance_")})
         if self.record:
             res["executed_actions"] = np.asarray(out["executed_actions"], np.float32)
             res["agent_pos"] = np.asarray(out["agent_pos"], np.float32)
