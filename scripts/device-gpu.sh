@@ -51,6 +51,9 @@ archive_results() {
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
 }
+# The variants of a variants file (variants-start, pair-after): one "NAME ARGS..." line each, blank and comment
+# lines left out.
+variant_lines() { grep -Ev '^[[:space:]]*(#|$)' "$1"; }
 # detached LOG CMD...: CMD in its own process session (setsid), so it runs on between calls while the machine is
 # held, with the MetaWorld kernels carried here, unbuffered output and JAX's compile log (the profile's source).
 detached() {
@@ -289,13 +292,12 @@ PY
     nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
     cp "$3" "$runs/variants.txt"
     while read -r name args; do
-      [ -n "$name" ] && [ "${name#\#}" = "$name" ] || continue
       eval "sets=($args)"
       mkdir -p "$runs/$name"
       XLA_PYTHON_CLIENT_PREALLOCATE=false detached "$runs/$name.log" python3 -m afro run "${CONFIG:-configs/paper.toml}" \
         --quiet -s "tasks=[\"$task\"]" -s 'methods=["dp3"]' -s "out=\"$runs/$name\"" "${sets[@]}"
       echo "started $name (pid $!): ${sets[*]}"
-    done < "$3"
+    done < <(variant_lines "$3")
     # PAIR=ema|ddim|starts: once these variants end, a paired comparison on each one's last policy checkpoint
     # (scripts/compare-samplers.sh, EPISODES each, into $RUNS/average.md, samplers.md or starts.md), so a single held machine
     # gives both the runs and their comparison; protocol-wait waits for it too.
@@ -311,10 +313,9 @@ PY
     while pgrep -f "[a]fro run .*out=\"$runs/" > /dev/null; do sleep 5; done
     cks=()
     while read -r name args; do
-      [ -n "$name" ] && [ "${name#\#}" = "$name" ] || continue
       [ "$PAIR" = ema ] && [[ $args != *policy.ema.enabled=true* ]] && continue
       for ck in "$runs/$name"/*/*/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
-    done < "$3"
+    done < <(variant_lines "$3")
     [ ${#cks[@]} -gt 0 ] || { echo "no policy checkpoint to compare under $runs"; exit 1; }
     AFRO="python3 -m afro" EPISODES=${EPISODES:-200} "$(dirname "$0")/compare-samplers.sh" "$runs" "${cks[@]}"
     ;;

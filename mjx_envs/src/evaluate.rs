@@ -18,20 +18,23 @@ pub struct EvalResult {
 }
 
 /// Per episode, the task's goal distance (metres) after the reset, its smallest value over the counted steps and
-/// its value after the last one: a failure that never moved the object has `closest` near `start`.
+/// its value after the last one, and the hand's closest approach to the object it must move: a failure that
+/// never moved the object has `closest` near `start`, and one that never reached it a large `hand_closest`.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct GoalDistances {
     pub start: Vec<f32>,
     pub closest: Vec<f32>,
     #[serde(rename = "final")]
     pub last: Vec<f32>,
+    pub hand_closest: Vec<f32>,
 }
 
 impl GoalDistances {
-    const KEYS: [&'static str; 3] = ["goal_distance_start", "goal_distance_closest", "goal_distance_final"];
+    const KEYS: [&'static str; 4] =
+        ["goal_distance_start", "goal_distance_closest", "goal_distance_final", "hand_to_object_closest"];
 
-    fn columns(&mut self) -> [&mut Vec<f32>; 3] {
-        [&mut self.start, &mut self.closest, &mut self.last]
+    fn columns(&mut self) -> [&mut Vec<f32>; 4] {
+        [&mut self.start, &mut self.closest, &mut self.last, &mut self.hand_closest]
     }
 }
 
@@ -63,14 +66,23 @@ impl EvalResult {
         self.successes() as f64 / self.success.len() as f64
     }
 
-    /// Over the failed episodes, the median goal distance at the start and the median closest distance (None
-    /// without goal distances or failures).
-    pub fn failed_medians(&self) -> Option<(f64, f64)> {
+    /// Over the failed episodes, the medians of the goal distance at the start, of its closest value and of the
+    /// hand's closest approach to the object (None without goal distances or failures).
+    pub fn failed_medians(&self) -> Option<FailedMedians> {
         let g = self.goal_distance.as_ref()?;
-        let failed =
-            |v: &[f32]| -> Vec<f32> { v.iter().zip(&self.success).filter(|(_, &s)| !s).map(|(&d, _)| d).collect() };
-        Some((median(failed(&g.start))?, median(failed(&g.closest))?))
+        let failed = |v: &[f32]| -> Option<f64> {
+            median(v.iter().zip(&self.success).filter(|(_, &s)| !s).map(|(&d, _)| d).collect())
+        };
+        Some(FailedMedians { start: failed(&g.start)?, closest: failed(&g.closest)?, hand: failed(&g.hand_closest)? })
     }
+}
+
+/// [`EvalResult::failed_medians`]: metres.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FailedMedians {
+    pub start: f64,
+    pub closest: f64,
+    pub hand: f64,
 }
 
 /// A jitted closed-loop evaluator for one task and batch size (compiled on the first call per policy function).
@@ -255,7 +267,7 @@ fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
 
 #[cfg(test)]
 mod tests {
-    use super::{EvalResult, GoalDistances};
+    use super::{EvalResult, FailedMedians, GoalDistances};
 
     #[test]
     fn success_rate_counts_successful_episodes() {
@@ -279,13 +291,15 @@ mod tests {
                 start: vec![0.5, 9.0, 0.25, 0.75, 9.0],
                 closest: vec![0.5, 0.0, 0.125, 0.25, 0.0],
                 last: vec![0.5; 5],
+                hand_closest: vec![0.0625, 0.0, 0.5, 0.25, 0.0],
             }),
         };
-        // failed: episodes 0, 2, 3 -> starts 0.5, 0.25, 0.75 (median 0.5), closest 0.5, 0.125, 0.25 (median 0.25)
-        assert_eq!(r.failed_medians(), Some((0.5, 0.25)));
+        // failed: episodes 0, 2, 3 -> starts 0.5, 0.25, 0.75 (median 0.5), closest 0.5, 0.125, 0.25 (median 0.25),
+        // hand 0.0625, 0.5, 0.25 (median 0.25)
+        assert_eq!(r.failed_medians(), Some(FailedMedians { start: 0.5, closest: 0.25, hand: 0.25 }));
         let two = EvalResult { success: vec![false, true, false, true, true], ..r.clone() };
         // failed: episodes 0, 2 -> the mean of the middle two
-        assert_eq!(two.failed_medians(), Some((0.375, 0.3125)));
+        assert_eq!(two.failed_medians(), Some(FailedMedians { start: 0.375, closest: 0.3125, hand: 0.28125 }));
         let none_failed = EvalResult { success: vec![true; 5], ..r };
         assert_eq!(none_failed.failed_medians(), None);
     }
@@ -317,7 +331,7 @@ mod tests {
                 assert!(*f < 10);
             }
             let g = r.goal_distance.as_ref().expect("MetaWorld tasks report goal distances");
-            assert_eq!((g.start.len(), g.closest.len(), g.last.len()), (3, 3, 3));
+            assert_eq!((g.start.len(), g.closest.len(), g.last.len(), g.hand_closest.len()), (3, 3, 3, 3));
             for i in 0..3 {
                 assert!(g.closest[i] <= g.last[i] && g.start[i] > 0.0, "episode {i}: {g:?}");
             }

@@ -111,7 +111,10 @@ def history_run(ev):
     def dial_to_goal(state):
         return np.linalg.norm(np.asarray(state.obs[:, 4:7]) - np.asarray(state.info["goal"]), axis=-1)
 
-    dists = [dial_to_goal(state)]
+    def hand_to_dial(state):  # the hand body (agent_pos' first three) to the observed dial
+        return np.linalg.norm(np.asarray(state.pipeline_state.xpos[:, hand]) - np.asarray(state.obs[:, 4:7]), axis=-1)
+
+    dists, reach = [dial_to_goal(state)], []
     for t in range(STEPS):
         d = state.pipeline_state
         ap.append(np.concatenate([np.asarray(d.xpos[:, hand]), np.asarray(d.site_xpos[:, right]),
@@ -120,7 +123,8 @@ def history_run(ev):
             pcs[t] = np.asarray(render(d))
         state = step(state, jnp.asarray(out["executed_actions"][:, t]))
         dists.append(dial_to_goal(state))
-    return out, captured, np.stack(ap, 1), pcs, np.stack(dists, 1)
+        reach.append(hand_to_dial(state))
+    return out, captured, np.stack(ap, 1), pcs, (np.stack(dists, 1), np.stack(reach, 1))
 
 
 def test_rejects_a_horizon_too_short_for_the_executed_chunk():
@@ -192,11 +196,13 @@ def test_point_clouds_are_the_renderers_at_the_observed_steps(ev, history_run):
 
 
 def test_goal_distances_are_the_replayed_episodes_start_closest_and_final(history_run):
-    out, _, _, _, dists = history_run  # dists [B, 1 + STEPS]: after the reset, then after each step
+    out, _, _, _, (dists, reach) = history_run  # [B, 1 + STEPS] after the reset, then after each step; [B, STEPS]
     np.testing.assert_allclose(out["goal_distance_start"], dists[:, 0], atol=1e-5)
     np.testing.assert_allclose(out["goal_distance_closest"], dists[:, 1:].min(1), atol=1e-5)
     np.testing.assert_allclose(out["goal_distance_final"], dists[:, -1], atol=1e-5)
     assert np.all(dists[:, 0] > 0.07), "the dial starts outside its success radius"
+    np.testing.assert_allclose(out["hand_to_object_closest"], reach.min(1), atol=1e-5)
+    assert np.all(reach.max(1) - reach.min(1) > 1e-3), "the hand moves relative to the dial"
 
 
 def test_constant_action_round_trips_the_norm_without_recompiling(ev):

@@ -107,15 +107,17 @@ pub struct Evaluation {
 /// `g` to 0.1 mm, so the evaluation log stays readable.
 fn rounded(g: &GoalDistances) -> GoalDistances {
     let r = |v: &[f32]| v.iter().map(|x| (x * 1e4).round() / 1e4).collect();
-    GoalDistances { start: r(&g.start), closest: r(&g.closest), last: r(&g.last) }
+    GoalDistances { start: r(&g.start), closest: r(&g.closest), last: r(&g.last), hand_closest: r(&g.hand_closest) }
 }
 
-/// ", failed episodes: closest X of Y m (medians)" where the evaluation has goal distances and failures.
+/// ", failed episodes (medians): ..." where the evaluation has goal distances and failures.
 pub fn failed_summary(result: &EvalResult) -> String {
     match result.failed_medians() {
-        Some((start, closest)) => {
-            format!(", failed episodes: closest {closest:.3} m to the goal from {start:.3} m (medians)")
-        }
+        Some(m) => format!(
+            ", failed episodes (medians): the hand came within {:.3} m of the object, the object within {:.3} m of \
+             the goal (from {:.3} m)",
+            m.hand, m.closest, m.start
+        ),
         None => String::new(),
     }
 }

@@ -345,7 +345,9 @@ class MetaWorldEnv(Env):
 
     def _metrics(self, success, obs, d, info) -> dict:
         dist = self.task.goal_distance(self.scene, obs, d, info).astype(jnp.float32)
-        return {"success": success, "goal_distance": dist}
+        # The hand to the (first) observed object: whether a failed episode ever reached what it had to move.
+        reach = jnp.linalg.norm(obs[0:3] - obs[4:7]).astype(jnp.float32)
+        return {"success": success, "goal_distance": dist, "hand_to_object": reach}
 
     # -- observation ----------------------------------------------------------------------------------------
 

@@ -5,7 +5,8 @@ agent_pos sizes, seconds per env step, the per-step success signal and the episo
 - MetaWorld (`tasks.TASKS`): agent_pos 9-d (hand position, right and left finger sites), action 4-d, success =
   metrics['success']; an episode succeeds if success holds after any step (DP3/AFRO's MetaWorld rule); the
   camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`);
-  metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target).
+  metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target), and
+  metrics['hand_to_object'] the hand's to the first observed object.
 - Adroit (`adroit_env.TASKS`): agent_pos door qpos[4:-2], pen qpos[:-6] (24-d each); action = nu (door 28, pen 24);
   success = metrics['goal_achieved']; an episode succeeds if the goal is achieved at its final step (the
   reference's Adroit rule); the camera is `adroit_env.camera_for(task)`; there is no scripted expert (a trained
@@ -66,6 +67,7 @@ class Suite:
     agent_pos: Callable[[Any], jax.Array]  # batched pipeline data -> [B, agent_pos_dim]
     success_key: str  # the metric holding the per-step success signal
     distance_key: str | None = None  # the metric holding the distance the success thresholds, if the task has one
+    reach_key: str | None = None  # the metric holding the hand's distance to the object it must move, if any
 
     def step_success(self, state) -> jax.Array:
         """[B] float: the task's success signal after the step that produced `state`."""
@@ -74,6 +76,10 @@ class Suite:
     def goal_distance(self, state) -> jax.Array | None:
         """[B] float: how far the task is from its success threshold's side after `state` (None: no distance)."""
         return None if self.distance_key is None else state.metrics[self.distance_key]
+
+    def hand_to_object(self, state) -> jax.Array | None:
+        """[B] float: the hand's distance to the object it must move after `state` (None: not defined)."""
+        return None if self.reach_key is None else state.metrics[self.reach_key]
 
     def episode_success(self, flags: jax.Array) -> jax.Array:
         """Episode success from per-step flags [T, B] (bool) by the task's rule."""
@@ -117,7 +123,8 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
             return jnp.concatenate([d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]], -1)
 
         return Suite(task, fam, env, camera, float(env.mj_model.opt.timestep) * FRAME_SKIP, env.task.max_steps,
-                     env.action_size, 9, ANY, agent_pos, "success", "goal_distance")
+                     env.action_size, 9, ANY, agent_pos, "success", "goal_distance",
+                     "hand_to_object")
     unknown = set(reward_options) - {"door_approach_weight"}
     if unknown:
         raise KeyError(f"unknown reward options {sorted(unknown)} (known: door_approach_weight)")

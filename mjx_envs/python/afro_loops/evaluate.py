@@ -12,8 +12,9 @@ cap by default; the last chunk is cut there). Success follows the task's rule (`
 after any step; Adroit, goal_achieved after the final step. `first_success` is the first step with the task's
 success signal (0-based: after executing action t), -1 if none. Where the task has a goal distance (MetaWorld:
 the distance its success thresholds, `suite`), each episode also reports it at the start, its smallest value over
-the counted steps and its value after the last one, so a failure can be told apart: the object never moved, or
-it came close and missed.
+the counted steps and its value after the last one, and the hand's closest approach to the object it must move,
+so a failure can be told apart: the hand never reached the object, it reached it and the object did not move,
+or the object came close and missed.
 
 Policy interface (inputs and outputs normalised; A = the task's action size, S = its agent_pos size):
 
@@ -197,6 +198,8 @@ class PolicyEvaluator:
         rec["success"] = self.suite.step_success(state) > 0.5  # per step; the episode rule is applied at the end
         if (dist := self.suite.goal_distance(state)) is not None:
             rec["goal_distance"] = dist
+        if (reach := self.suite.hand_to_object(state)) is not None:
+            rec["hand_to_object"] = reach
         if render:
             state, ob = self.observe(state)
             hist = jax.tree.map(lambda h, o: jnp.concatenate([h[:, 1:], o[:, None]], 1), hist, ob)
@@ -249,6 +252,8 @@ class PolicyEvaluator:
             dist = rec["goal_distance"]  # [max_steps, B]
             out.update(goal_distance_start=self.suite.goal_distance(state), goal_distance_closest=dist.min(0),
                        goal_distance_final=dist[-1])
+        if "hand_to_object" in rec:
+            out["hand_to_object_closest"] = rec["hand_to_object"].min(0)
         if self.record:
             out.update(executed_actions=jnp.swapaxes(rec["action"], 0, 1),
                        agent_pos=jnp.swapaxes(rec["agent_pos"], 0, 1), step_success=jnp.swapaxes(flags, 0, 1))
@@ -266,7 +271,8 @@ class PolicyEvaluator:
     def evaluate(self, act_fn: ActFn, params, norm: dict | None, seed: int, first: int = 0) -> dict[str, np.ndarray]:
         """Episodes first .. first + batch - 1 of `seed` under the policy. Returns numpy arrays: `success` [batch]
         bool (the task's rule), `first_success` [batch] int64 (-1: never), where the task has a goal distance
-        `goal_distance_start`, `goal_distance_closest` and `goal_distance_final` [batch] float32, and with record=True
+        `goal_distance_start`, `goal_distance_closest`, `goal_distance_final` and `hand_to_object_closest`
+        [batch] float32, and with record=True
         `executed_actions` [batch, max_steps, A] (after clipping) and `agent_pos` [batch, max_steps, S] (before
         each action), float32, and `step_success` [batch, max_steps] bool (the signal after each action)."""
         keys = sharding.shard_keys(episode_keys(seed, first, self.batch), self.mesh)
@@ -274,7 +280,8 @@ class PolicyEvaluator:
         out = self._run(act_fn, params, prepare_norm(norm, self.agent_pos_dim, self.action_dim), keys,
                         _policy_base(seed, first))
         res = {"success": np.asarray(out["success"], bool), "first_success": np.asarray(out["first_success"], np.int64)}
-        res.update({k: np.asarray(v, np.float32) for k, v in out.items() if k.startswith("goal_distance_")})
+        res.update({k: np.asarray(v, np.float32) for k, v in out.items()
+                    if k.startswith(("goal_distance_", "hand_to_object_"))})
         if self.record:
             res["executed_actions"] = np.asarray(out["executed_actions"], np.float32)
             res["agent_pos"] = np.asarray(out["agent_pos"], np.float32)
