@@ -22,30 +22,30 @@ pub struct EvalResult {
 /// never moved the object has `closest` near `start`, and one that never reached it a large `hand_closest`.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct GoalDistances {
-    pub start: Vec<f32>,
-    pub closest: Vec<f32>,
+    pub start: Vec<f64>,
+    pub closest: Vec<f64>,
     #[serde(rename = "final")]
-    pub last: Vec<f32>,
-    pub hand_closest: Vec<f32>,
+    pub last: Vec<f64>,
+    pub hand_closest: Vec<f64>,
 }
 
 impl GoalDistances {
     const KEYS: [&'static str; 4] =
         ["goal_distance_start", "goal_distance_closest", "goal_distance_final", "hand_to_object_closest"];
 
-    fn columns(&mut self) -> [&mut Vec<f32>; 4] {
+    fn columns(&mut self) -> [&mut Vec<f64>; 4] {
         [&mut self.start, &mut self.closest, &mut self.last, &mut self.hand_closest]
     }
 }
 
 /// The median of `values` (None for none), the mean of the middle two for an even count.
-fn median(mut values: Vec<f32>) -> Option<f64> {
-    values.sort_by(f32::total_cmp);
+fn median(mut values: Vec<f64>) -> Option<f64> {
+    values.sort_by(f64::total_cmp);
     let n = values.len();
     match n {
         0 => None,
-        _ if n % 2 == 1 => Some(values[n / 2] as f64),
-        _ => Some((values[n / 2 - 1] as f64 + values[n / 2] as f64) / 2.0),
+        _ if n % 2 == 1 => Some(values[n / 2]),
+        _ => Some((values[n / 2 - 1] + values[n / 2]) / 2.0),
     }
 }
 
@@ -70,7 +70,7 @@ impl EvalResult {
     /// hand's closest approach to the object (None without goal distances or failures).
     pub fn failed_medians(&self) -> Option<FailedMedians> {
         let g = self.goal_distance.as_ref()?;
-        let failed = |v: &[f32]| -> Option<f64> {
+        let failed = |v: &[f64]| -> Option<f64> {
             median(v.iter().zip(&self.success).filter(|(_, &s)| !s).map(|(&d, _)| d).collect())
         };
         Some(FailedMedians { start: failed(&g.start)?, closest: failed(&g.closest)?, hand: failed(&g.hand_closest)? })
@@ -244,7 +244,7 @@ impl PolicyEvaluator {
             if d.contains(GoalDistances::KEYS[0])? {
                 let g = out.goal_distance.get_or_insert_with(GoalDistances::default);
                 for (key, column) in GoalDistances::KEYS.into_iter().zip(g.columns()) {
-                    let v: Vec<f32> = item(&d, key)?.call_method0("tolist")?.extract()?;
+                    let v: Vec<f64> = item(&d, key)?.call_method0("tolist")?.extract()?;
                     if v.len() < keep {
                         return Err(pyo3::exceptions::PyValueError::new_err(format!(
                             "evaluate returned {} values of `{key}`, expected {}",

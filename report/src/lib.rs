@@ -1,10 +1,12 @@
 //! Reports from run directories (layout in README.md): the paper's success table as markdown and CSV, stage
-//! wall times, success and loss plots, a linear probe of the state from encoder features and their t-SNE.
+//! wall times, how the failed episodes ended, success and loss plots, a linear probe of the state from encoder
+//! features and their t-SNE.
 
 pub mod cli;
 pub mod csv;
 pub mod discover;
 pub mod error;
+pub mod failures;
 pub mod features;
 pub mod jsonl;
 pub mod markdown;

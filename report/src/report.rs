@@ -117,6 +117,7 @@ pub fn write(runs: &[Run], out: &Path, opts: &Options) -> anyhow::Result<Report>
     markdown += &crate::success::paper_section();
     markdown += &crate::success::runs_section(&table);
     markdown += &crate::walltime::section(&ordered);
+    markdown += &crate::failures::section(&ordered);
     if !features.is_empty() {
         markdown += &features_section(&features, opts);
     }

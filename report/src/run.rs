@@ -13,6 +13,8 @@ pub struct Eval {
     pub success_rate: f64,
     pub episodes: Option<u64>,
     pub seconds: Option<f64>,
+    /// Per episode, how it ended (MetaWorld evaluations since 2026-12-23; `crate::failures`).
+    pub outcomes: Option<crate::failures::Outcomes>,
 }
 
 /// One logged training step: its step and every numeric value on that line.
@@ -83,7 +85,8 @@ pub fn read_evals(path: &Path) -> Result<Vec<Eval>> {
             return Err(bad(&format!("`success_rate` {rate} is outside [0, 1]")));
         }
         let seconds = line.number_field(path, "seconds")?;
-        evals.push(Eval { epoch, success_rate: rate, episodes: episodes.map(|n| n as u64), seconds });
+        let outcomes = crate::failures::parse(path, &line)?;
+        evals.push(Eval { epoch, success_rate: rate, episodes: episodes.map(|n| n as u64), seconds, outcomes });
     }
     evals.sort_by(|a, b| a.epoch.total_cmp(&b.epoch));
     Ok(evals)

@@ -111,8 +111,10 @@ def history_run(ev):
     def dial_to_goal(state):
         return np.linalg.norm(np.asarray(state.obs[:, 4:7]) - np.asarray(state.info["goal"]), axis=-1)
 
-    def hand_to_dial(state):  # the hand body (agent_pos' first three) to the observed dial
-        return np.linalg.norm(np.asarray(state.pipeline_state.xpos[:, hand]) - np.asarray(state.obs[:, 4:7]), axis=-1)
+    def hand_to_dial(state):  # the point between the finger pads (agent_pos' last six) to the observed dial
+        d = state.pipeline_state
+        tcp = (np.asarray(d.site_xpos[:, right]) + np.asarray(d.site_xpos[:, left])) / 2
+        return np.linalg.norm(tcp - np.asarray(state.obs[:, 4:7]), axis=-1)
 
     dists, reach = [dial_to_goal(state)], []
     for t in range(STEPS):

@@ -13,7 +13,8 @@ Per task:
 - success parity: along a rollout of metaworld's env driven by the JAX expert, the TaskDef's success equals
   metaworld's `info["success"]` at every step (for stick-push this exercises the contact sensors), and its goal
   distance metaworld's `info["obj_to_target"]` (stick-pull: the distance its success thresholds, the thermos
-  handle to the target; its obj_to_target is taken 5 cm further in x).
+  handle to the target; its obj_to_target is taken 5 cm further in x), and its hand-to-object distance
+  metaworld's tcp_center to the first observed object.
 One end-to-end MJX test (impl 'warp' on the CPU; the first compile takes minutes, kernels are cached in
 ~/.cache/warp) resets and steps a batch of two tasks with movable bodies / contact sensors.
 
@@ -111,6 +112,7 @@ class Ours:
         self.view = types.SimpleNamespace(
             task=self.task, scene=s,
             _ids=dict(hand=s.body("hand"), right=s.body("rightclaw"), left=s.body("leftclaw")),
+            _pads=(s.site("rightEndEffector"), s.site("leftEndEffector")),
             _obs_low=np.concatenate([mwe.HAND_SPACE_LOW, [-1.0], np.full(mwe.OBS_OBJ_MAX, -np.inf)]),
             _obs_high=np.concatenate([mwe.HAND_SPACE_HIGH, [1.0], np.full(mwe.OBS_OBJ_MAX, np.inf)]),
             _goal_low=np.asarray(self.task.goal_low), _goal_high=np.asarray(self.task.goal_high))
@@ -125,8 +127,9 @@ class Ours:
     def success(self, obs, info) -> bool:
         return bool(self.task.success(self.scene, jnp.asarray(obs), self.d, info))
 
-    def goal_distance(self, obs, info) -> float:
-        return float(self.task.goal_distance(self.scene, jnp.asarray(obs), self.d, info))
+    def metrics(self, obs, info) -> dict[str, float]:
+        m = mwe.MetaWorldEnv._metrics(self.view, jnp.float32(0.0), jnp.asarray(obs), self.d, info)
+        return {k: float(v) for k, v in m.items()}
 
     def mirror(self, env) -> None:
         """Put metaworld's state into our data: joints, controls, mocap, the poses of the static bodies metaworld
@@ -311,12 +314,17 @@ def test_success_parity_along_expert_rollouts(task):
             with jax.enable_x64(True):
                 got = o.obs(prev, info["goal"])
                 ok = o.success(got, info)
-                dist = o.goal_distance(got, info)
+                m = o.metrics(got, info)
             prev = got[:18]
             want_dist = (np.linalg.norm(obs[11:14] - env._target_pos) if task == "stick-pull"
                          else mw_info["obj_to_target"])
-            if abs(dist - want_dist) > OBS_ATOL:
-                problems.append(f"seed {seed} step {t}: goal distance ours {dist:.5f}, metaworld {want_dist:.5f}")
+            if abs(m["goal_distance"] - want_dist) > OBS_ATOL:
+                problems.append(f"seed {seed} step {t}: goal distance ours {m['goal_distance']:.5f}, "
+                                f"metaworld {want_dist:.5f}")
+            want_reach = np.linalg.norm(env.tcp_center - obs[4:7])  # metaworld's tcp_to_obj
+            if abs(m["hand_to_object"] - want_reach) > OBS_ATOL:
+                problems.append(f"seed {seed} step {t}: hand to object ours {m['hand_to_object']:.5f}, "
+                                f"metaworld {want_reach:.5f}")
             if (msg := _obs_mismatch(got, obs)):
                 problems.append(f"seed {seed} step {t}: {msg}")
             if ok != bool(mw_info["success"]):

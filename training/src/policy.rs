@@ -102,11 +102,14 @@ pub struct Evaluation {
     /// has one: how near the failed episodes came.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub goal_distance: Option<GoalDistances>,
+    /// Per episode, whether it succeeded (empty when read back: the readers need only the counts).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub episode_success: Vec<bool>,
 }
 
 /// `g` to 0.1 mm, so the evaluation log stays readable.
 fn rounded(g: &GoalDistances) -> GoalDistances {
-    let r = |v: &[f32]| v.iter().map(|x| (x * 1e4).round() / 1e4).collect();
+    let r = |v: &[f64]| v.iter().map(|x| (x * 1e4).round() / 1e4).collect();
     GoalDistances { start: r(&g.start), closest: r(&g.closest), last: r(&g.last), hand_closest: r(&g.hand_closest) }
 }
 
@@ -413,6 +416,7 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
             episodes: result.episodes(),
             seconds: t0.elapsed().as_secs_f64(),
             goal_distance: result.goal_distance.as_ref().map(rounded),
+            episode_success: result.success.clone(),
         };
         let rec = serde_json::to_value(&e)?.as_object().cloned().unwrap_or_default();
         self.eval_log.write(&rec)?;
@@ -544,6 +548,7 @@ pub fn read_evaluations(path: &Path) -> anyhow::Result<Vec<Evaluation>> {
             episodes: num(r, "episodes") as usize,
             seconds: num(r, "seconds"),
             goal_distance: None, // not needed by the readers (the summary and the report)
+            episode_success: Vec::new(),
         })
         .collect())
 }

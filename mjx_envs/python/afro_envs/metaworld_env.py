@@ -279,6 +279,7 @@ class MetaWorldEnv(Env):
                               if render_sites and task.target_site is not None else None)
         self._ids = dict(hand=self.scene.body("hand"), right=self.scene.body("rightclaw"),
                          left=self.scene.body("leftclaw"))
+        self._pads = (self.scene.site("rightEndEffector"), self.scene.site("leftEndEffector"))
         self.mjx_model = mjx.put_model(self.mj_model, impl=impl)
         self.batch = batch
         self._data0 = mjx.make_data(self.mj_model, impl=impl, naconmax=contacts_per_world * batch, njmax=njmax)
@@ -345,8 +346,10 @@ class MetaWorldEnv(Env):
 
     def _metrics(self, success, obs, d, info) -> dict:
         dist = self.task.goal_distance(self.scene, obs, d, info).astype(jnp.float32)
-        # The hand to the (first) observed object: whether a failed episode ever reached what it had to move.
-        reach = jnp.linalg.norm(obs[0:3] - obs[4:7]).astype(jnp.float32)
+        # The gripper (metaworld's tcp_center, between the finger pads) to the first observed object: whether a
+        # failed episode ever reached what it had to move.
+        tcp = (d.site_xpos[self._pads[0]] + d.site_xpos[self._pads[1]]) / 2
+        reach = jnp.linalg.norm(tcp - obs[4:7]).astype(jnp.float32)
         return {"success": success, "goal_distance": dist, "hand_to_object": reach}
 
     # -- observation ----------------------------------------------------------------------------------------

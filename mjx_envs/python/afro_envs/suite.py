@@ -6,7 +6,8 @@ agent_pos sizes, seconds per env step, the per-step success signal and the episo
   metrics['success']; an episode succeeds if success holds after any step (DP3/AFRO's MetaWorld rule); the
   camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`);
   metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target), and
-  metrics['hand_to_object'] the hand's to the first observed object.
+  metrics['hand_to_object'] the gripper's (between the finger pads, metaworld's tcp_center) to the first
+  observed object.
 - Adroit (`adroit_env.TASKS`): agent_pos door qpos[4:-2], pen qpos[:-6] (24-d each); action = nu (door 28, pen 24);
   success = metrics['goal_achieved']; an episode succeeds if the goal is achieved at its final step (the
   reference's Adroit rule); the camera is `adroit_env.camera_for(task)`; there is no scripted expert (a trained

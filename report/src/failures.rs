@@ -1,0 +1,210 @@
+//! How the failed episodes ended, from the per-episode outcomes `eval.jsonl` keeps for MetaWorld tasks
+//! (`episode_success` and `goal_distance`: the distance the task's success thresholds at the start and at its
+//! closest, and the gripper's closest approach to the object it must move). A failure either never reached the
+//! object, reached it without bringing it closer to the goal, or brought it closer and missed.
+
+use crate::error::{ReportError, Result};
+use crate::jsonl::Line;
+use crate::markdown::{pct, table};
+use crate::run::Run;
+use serde_json::Value;
+use std::path::Path;
+
+/// The gripper within this distance of the object's centre counts as having reached it (metres; metaworld's
+/// grasp tests use 2-5 cm).
+pub const REACHED: f64 = 0.05;
+/// The object at least this much closer to the goal than at the start counts as moved toward it (metres).
+pub const MOVED: f64 = 0.01;
+
+/// One evaluation's episodes, in episode order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outcomes {
+    pub success: Vec<bool>,
+    pub start: Vec<f64>,
+    pub closest: Vec<f64>,
+    pub hand_closest: Vec<f64>,
+}
+
+/// The outcomes on one eval.jsonl line; `None` for lines written without them (Adroit, runs before 2026-12-23).
+pub fn parse(path: &Path, line: &Line) -> Result<Option<Outcomes>> {
+    let Some(goal) = line.object.get("goal_distance") else { return Ok(None) };
+    let bad = |msg: String| ReportError::BadLine { path: path.to_path_buf(), line: line.number, msg };
+    let numbers = |key: &str| -> Result<Vec<f64>> {
+        goal.get(key)
+            .and_then(Value::as_array)
+            .and_then(|v| v.iter().map(Value::as_f64).collect::<Option<Vec<f64>>>())
+            .ok_or_else(|| bad(format!("`goal_distance.{key}` must be an array of numbers")))
+    };
+    let success = line
+        .object
+        .get("episode_success")
+        .and_then(Value::as_array)
+        .and_then(|v| v.iter().map(Value::as_bool).collect::<Option<Vec<bool>>>())
+        .ok_or_else(|| bad("`goal_distance` needs `episode_success`, an array of booleans".into()))?;
+    let o = Outcomes {
+        start: numbers("start")?,
+        closest: numbers("closest")?,
+        hand_closest: numbers("hand_closest")?,
+        success,
+    };
+    let n = o.success.len();
+    if [o.start.len(), o.closest.len(), o.hand_closest.len()].iter().any(|&len| len != n) {
+        return Err(bad(format!("`goal_distance` arrays and `episode_success` ({n} episodes) differ in length")));
+    }
+    Ok(Some(o))
+}
+
+/// Failures of a set of evaluations by how they ended.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Breakdown {
+    pub episodes: usize,
+    pub failed: usize,
+    pub not_reached: usize,
+    pub not_moved: usize,
+    pub missed: usize,
+    /// Medians over the failed episodes (metres).
+    pub hand_median: f64,
+    pub closest_median: f64,
+    pub start_median: f64,
+}
+
+pub fn breakdown<'a>(evals: impl IntoIterator<Item = &'a Outcomes>) -> Option<Breakdown> {
+    let mut b = Breakdown::default();
+    let (mut hand, mut closest, mut start) = (Vec::new(), Vec::new(), Vec::new());
+    for o in evals {
+        b.episodes += o.success.len();
+        for i in (0..o.success.len()).filter(|&i| !o.success[i]) {
+            b.failed += 1;
+            if o.hand_closest[i] > REACHED {
+                b.not_reached += 1;
+            } else if o.start[i] - o.closest[i] < MOVED {
+                b.not_moved += 1;
+            } else {
+                b.missed += 1;
+            }
+            hand.push(o.hand_closest[i]);
+            closest.push(o.closest[i]);
+            start.push(o.start[i]);
+        }
+    }
+    if b.episodes == 0 {
+        return None;
+    }
+    b.hand_median = median(hand);
+    b.closest_median = median(closest);
+    b.start_median = median(start);
+    Some(b)
+}
+
+/// NaN for no values.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+fn share(part: usize, of: usize) -> String {
+    if of == 0 {
+        return "—".into();
+    }
+    pct(part as f64 / of as f64)
+}
+
+fn metres(x: f64) -> String {
+    if x.is_nan() {
+        "—".into()
+    } else {
+        format!("{x:.3}")
+    }
+}
+
+/// The section, over every evaluation of each run that has outcomes; empty when no run has any.
+pub fn section(runs: &[&Run]) -> String {
+    let mut rows = Vec::new();
+    for r in runs {
+        let Some(b) = breakdown(r.evals.iter().filter_map(|e| e.outcomes.as_ref())) else { continue };
+        rows.push(vec![
+            r.label(),
+            format!("{} of {}", b.failed, b.episodes),
+            share(b.not_reached, b.failed),
+            share(b.not_moved, b.failed),
+            share(b.missed, b.failed),
+            metres(b.hand_median),
+            metres(b.closest_median),
+            metres(b.start_median),
+        ]);
+    }
+    if rows.is_empty() {
+        return String::new();
+    }
+    let header: Vec<String> = [
+        "Run",
+        "Failed episodes",
+        "Never reached the object (%)",
+        "Reached, not moved to the goal (%)",
+        "Moved, missed (%)",
+        "Gripper's closest (m)",
+        "Object's closest to the goal (m)",
+        "Object's start (m)",
+    ]
+    .map(String::from)
+    .to_vec();
+    format!(
+        "## How the failed episodes ended\n\nOver every evaluation of the run. Reached: the gripper (between the \
+         finger pads) within {REACHED} m of the object it must move; moved: the object at least {MOVED} m closer \
+         to the goal than at the start, by the distance the task's success thresholds. Distances are medians over \
+         the failed episodes.\n\n{}\n",
+        table(&header, &rows)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::jsonl;
+
+    fn outcomes(text: &str) -> Result<Option<Outcomes>> {
+        let p = Path::new("eval.jsonl");
+        let lines = jsonl::parse(p, text)?;
+        parse(p, &lines[0])
+    }
+
+    #[test]
+    fn failures_are_split_by_how_far_they_got() {
+        let o = Outcomes {
+            //            ok    never reached  not moved  missed  not moved (moved 5 mm)
+            success: vec![true, false, false, false, false],
+            start: vec![0.5, 0.5, 0.4, 0.6, 0.3],
+            closest: vec![0.0, 0.5, 0.4, 0.2, 0.295],
+            hand_closest: vec![0.01, 0.2, 0.02, 0.03, 0.05],
+        };
+        let b = breakdown([&o, &o]).unwrap();
+        assert_eq!((b.episodes, b.failed, b.not_reached, b.not_moved, b.missed), (10, 8, 2, 4, 2));
+        // failed hands 0.2, 0.02, 0.03, 0.05 (twice each): median (0.03 + 0.05) / 2
+        assert!((b.hand_median - 0.04).abs() < 1e-12);
+        assert!((b.closest_median - (0.295 + 0.4) / 2.0).abs() < 1e-12);
+        assert!((b.start_median - 0.45).abs() < 1e-12);
+        assert_eq!(breakdown(std::iter::empty()), None);
+    }
+
+    #[test]
+    fn outcomes_are_read_from_eval_lines_and_bad_ones_named() {
+        let good = r#"{"epoch": 10, "success_rate": 0.5, "episode_success": [true, false],
+            "goal_distance": {"start": [0.5, 0.4], "closest": [0.01, 0.3], "final": [0.02, 0.3], "hand_closest": [0.0, 0.1]}}"#
+            .replace('\n', " ");
+        let o = outcomes(&good).unwrap().unwrap();
+        assert_eq!(o.success, vec![true, false]);
+        assert_eq!((o.start[1], o.closest[1], o.hand_closest[1]), (0.4, 0.3, 0.1));
+        assert_eq!(outcomes(r#"{"epoch": 10, "success_rate": 0.5}"#).unwrap(), None);
+        let short = good.replace("[0.5, 0.4]", "[0.5]");
+        let e = outcomes(&short).err().unwrap().to_string();
+        assert!(e.contains("eval.jsonl:1") && e.contains("differ in length"), "{e}");
+        let e = outcomes(&good.replace(r#""episode_success": [true, false],"#, "")).err().unwrap().to_string();
+        assert!(e.contains("episode_success"), "{e}");
+        let e = outcomes(&good.replace("[0.0, 0.1]", r#"["a", 0.1]"#)).err().unwrap().to_string();
+        assert!(e.contains("goal_distance.hand_closest"), "{e}");
+    }
+}
