@@ -6,7 +6,6 @@
 use crate::error::{ReportError, Result};
 use crate::jsonl::Line;
 use crate::markdown::{pct, table};
-use crate::run::Run;
 use serde_json::Value;
 use std::path::Path;
 
@@ -121,13 +120,13 @@ fn metres(x: f64) -> String {
     }
 }
 
-/// The section, over every evaluation of each run that has outcomes; empty when no run has any.
-pub fn section(runs: &[&Run]) -> String {
+/// The section, one row per labelled run over all of its evaluations' outcomes; empty when no run has any.
+pub fn section(runs: &[(String, Vec<&Outcomes>)]) -> String {
     let mut rows = Vec::new();
-    for r in runs {
-        let Some(b) = breakdown(r.evals.iter().filter_map(|e| e.outcomes.as_ref())) else { continue };
+    for (label, outcomes) in runs {
+        let Some(b) = breakdown(outcomes.iter().copied()) else { continue };
         rows.push(vec![
-            r.label(),
+            label.clone(),
             format!("{} of {}", b.failed, b.episodes),
             share(b.not_reached, b.failed),
             share(b.not_moved, b.failed),

@@ -117,7 +117,9 @@ pub fn write(runs: &[Run], out: &Path, opts: &Options) -> anyhow::Result<Report>
     markdown += &crate::success::paper_section();
     markdown += &crate::success::runs_section(&table);
     markdown += &crate::walltime::section(&ordered);
-    markdown += &crate::failures::section(&ordered);
+    let outcomes: Vec<(String, Vec<&crate::failures::Outcomes>)> =
+        ordered.iter().map(|r| (r.label(), r.evals.iter().filter_map(|e| e.outcomes.as_ref()).collect())).collect();
+    markdown += &crate::failures::section(&outcomes);
     if !features.is_empty() {
         markdown += &features_section(&features, opts);
     }

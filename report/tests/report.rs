@@ -160,3 +160,28 @@ fn gzipped_training_logs_load_as_the_plain_ones() {
     assert_eq!(filed.policy.as_ref().map(Vec::len), Some(7));
     assert_eq!(filed.policy, plain.policy);
 }
+
+/// eval.jsonl lines with per-episode outcomes give report.md the section on how the failed episodes ended, with
+/// the split and medians of those episodes; a report of runs without them has no such section.
+#[test]
+fn failed_episodes_are_told_apart_in_the_report() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = write_run(tmp.path(), &RunSpec { evals: &[0.5], ..Default::default() });
+    // Four episodes: a success, a failure that never reached the object (hand 0.3 m away), one that reached it
+    // and did not move it (0.40 -> 0.395), one that moved it 0.25 m and missed.
+    let line = r#"{"epoch": 10, "success_rate": 0.25, "episodes": 4, "episode_success": [true, false, false, false], "goal_distance": {"start": [0.5, 0.45, 0.4, 0.6], "closest": [0.01, 0.45, 0.395, 0.35], "final": [0.01, 0.45, 0.4, 0.36], "hand_closest": [0.0, 0.3, 0.02, 0.01]}}"#;
+    std::fs::write(dir.join("policy/eval.jsonl"), format!("{line}\n")).unwrap();
+    let runs = load_runs(&[tmp.path()]).unwrap();
+    let md = write(&runs, &tmp.path().join("out"), &Options { plots: false, ..Default::default() }).unwrap().markdown;
+    assert!(md.contains("## How the failed episodes ended"), "{md}");
+    // 3 failures, a third of each kind; medians over the failed: hand 0.02, closest 0.395, start 0.45.
+    let row = md.lines().find(|l| l.contains("3 of 4")).unwrap_or_else(|| panic!("{md}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).filter(|c| !c.is_empty()).collect();
+    assert_eq!(cells[2..], ["33.3", "33.3", "33.3", "0.020", "0.395", "0.450"], "{row}");
+
+    let plain = tempfile::tempdir().unwrap();
+    write_run(plain.path(), &RunSpec { evals: &[0.5], ..Default::default() });
+    let runs = load_runs(&[plain.path()]).unwrap();
+    let md = write(&runs, &plain.path().join("out"), &Options { plots: false, ..Default::default() }).unwrap().markdown;
+    assert!(!md.contains("How the failed episodes ended"), "{md}");
+}
