@@ -87,6 +87,13 @@ place_parts() {
   echo "parts of at most $budget bytes (the working tree is $tree) in ${#room[@]} folders, one call each:"
   ls -la .device-p*
 }
+# Whether a policy checkpoint keeps its optimised parameters beside the moving average (`params/online.NAME`,
+# training/src/policy_ema.rs), read from the safetensors header: 8 bytes of length, then JSON.
+holds_online_parameters() {
+  python3 -c 'import json, struct, sys
+f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]
+sys.exit(0 if any(k.startswith("params/online.") for k in json.loads(f.read(n))) else 1)' "$1"
+}
 # Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
 join_parts() {
@@ -308,13 +315,17 @@ PY
     ;;
   pair-after)
     # pair-after RUNS FILE (variants-start's PAIR): waits for the variants of FILE under RUNS, then compares. With
-    # PAIR=ema only the variants that switch the average on have two sets of parameters to compare.
+    # PAIR=ema only the checkpoints that keep the optimised parameters beside their average (a run with the average
+    # on, however its config said so) have two sets to compare.
     runs=$2
     while pgrep -f "[a]fro run .*out=\"$runs/" > /dev/null; do sleep 5; done
     cks=()
-    while read -r name args; do
-      [ "$PAIR" = ema ] && [[ $args != *policy.ema.enabled=true* ]] && continue
-      for ck in "$runs/$name"/*/*/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
+    while read -r name _; do
+      for ck in "$runs/$name"/*/*/seed*/policy/last.safetensors; do
+        [ -f "$ck" ] || continue
+        [ "$PAIR" = ema ] && ! holds_online_parameters "$ck" && continue
+        cks+=("$ck")
+      done
     done < <(variant_lines "$3")
     [ ${#cks[@]} -gt 0 ] || { echo "no policy checkpoint to compare under $runs"; exit 1; }
     AFRO="python3 -m afro" EPISODES=${EPISODES:-200} "$(dirname "$0")/compare-samplers.sh" "$runs" "${cks[@]}"
