@@ -230,29 +230,12 @@ impl PolicyEvaluator {
         while first < episodes {
             let d = inner.call_method1("evaluate", (act_fn, params, norm, seed, first))?.cast_into::<PyDict>()?;
             let keep = self.batch.min(episodes - first);
-            let success: Vec<bool> = item(&d, "success")?.call_method0("tolist")?.extract()?;
-            let first_success: Vec<i64> = item(&d, "first_success")?.call_method0("tolist")?.extract()?;
-            if success.len() < keep || first_success.len() < keep {
-                return Err(pyo3::exceptions::PyValueError::new_err(format!(
-                    "evaluate returned {} episodes, expected {}",
-                    success.len(),
-                    self.batch
-                )));
-            }
-            out.success.extend_from_slice(&success[..keep]);
-            out.first_success.extend_from_slice(&first_success[..keep]);
+            out.success.extend(kept::<bool>(&d, "success", keep, self.batch)?);
+            out.first_success.extend(kept::<i64>(&d, "first_success", keep, self.batch)?);
             if d.contains(GoalDistances::KEYS[0])? {
                 let g = out.goal_distance.get_or_insert_with(GoalDistances::default);
                 for (key, column) in GoalDistances::KEYS.into_iter().zip(g.columns()) {
-                    let v: Vec<f64> = item(&d, key)?.call_method0("tolist")?.extract()?;
-                    if v.len() < keep {
-                        return Err(pyo3::exceptions::PyValueError::new_err(format!(
-                            "evaluate returned {} values of `{key}`, expected {}",
-                            v.len(),
-                            self.batch
-                        )));
-                    }
-                    column.extend_from_slice(&v[..keep]);
+                    column.extend(kept::<f64>(&d, key, keep, self.batch)?);
                 }
             }
             first += self.batch;
@@ -263,6 +246,24 @@ impl PolicyEvaluator {
 
 fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
     d.get_item(key)?.ok_or_else(|| pyo3::exceptions::PyKeyError::new_err(format!("evaluate returned no `{key}`")))
+}
+
+/// The first `keep` per-episode values of `key` in one batch's result (`batch` episodes), refused when fewer came.
+fn kept<'py, T: pyo3::conversion::FromPyObjectOwned<'py>>(
+    d: &Bound<'py, PyDict>,
+    key: &str,
+    keep: usize,
+    batch: usize,
+) -> PyResult<Vec<T>> {
+    let mut v: Vec<T> = item(d, key)?.call_method0("tolist")?.extract()?;
+    if v.len() < keep {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "evaluate returned {} values of `{key}`, expected {batch}",
+            v.len()
+        )));
+    }
+    v.truncate(keep);
+    Ok(v)
 }
 
 #[cfg(test)]
