@@ -20,6 +20,9 @@ pub struct EvalResult {
 /// Per episode, the task's goal distance (metres) after the reset, its smallest value over the counted steps and
 /// its value after the last one, and the hand's closest approach to the object it must move: a failure that
 /// never moved the object has `closest` near `start`, and one that never reached it a large `hand_closest`.
+/// With them the two ends of that approach (world x, y, z): where the gripper was at it and where the object
+/// started, so a report can tell a policy that goes where the object is from one that goes to the same place
+/// every episode (empty where the evaluator gave none).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct GoalDistances {
     pub start: Vec<f64>,
@@ -27,14 +30,23 @@ pub struct GoalDistances {
     #[serde(rename = "final")]
     pub last: Vec<f64>,
     pub hand_closest: Vec<f64>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub hand_at_closest: Vec<[f64; 3]>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub object_start: Vec<[f64; 3]>,
 }
 
 impl GoalDistances {
     const KEYS: [&'static str; 4] =
         ["goal_distance_start", "goal_distance_closest", "goal_distance_final", "hand_to_object_closest"];
+    const POSITION_KEYS: [&'static str; 2] = ["hand_at_closest", "object_start"];
 
     fn columns(&mut self) -> [&mut Vec<f64>; 4] {
         [&mut self.start, &mut self.closest, &mut self.last, &mut self.hand_closest]
+    }
+
+    fn position_columns(&mut self) -> [&mut Vec<[f64; 3]>; 2] {
+        [&mut self.hand_at_closest, &mut self.object_start]
     }
 }
 
@@ -237,6 +249,11 @@ impl PolicyEvaluator {
                 for (key, column) in GoalDistances::KEYS.into_iter().zip(g.columns()) {
                     column.extend(kept::<f64>(&d, key, keep, self.batch)?);
                 }
+                for (key, column) in GoalDistances::POSITION_KEYS.into_iter().zip(g.position_columns()) {
+                    if d.contains(key)? {
+                        column.extend(kept::<[f64; 3]>(&d, key, keep, self.batch)?);
+                    }
+                }
             }
             first += self.batch;
         }
@@ -293,6 +310,7 @@ mod tests {
                 closest: vec![0.5, 0.0, 0.125, 0.25, 0.0],
                 last: vec![0.5; 5],
                 hand_closest: vec![0.0625, 0.0, 0.5, 0.25, 0.0],
+                ..Default::default()
             }),
         };
         // failed: episodes 0, 2, 3 -> starts 0.5, 0.25, 0.75 (median 0.5), closest 0.5, 0.125, 0.25 (median 0.25),
@@ -333,8 +351,13 @@ mod tests {
             }
             let g = r.goal_distance.as_ref().expect("MetaWorld tasks report goal distances");
             assert_eq!((g.start.len(), g.closest.len(), g.last.len(), g.hand_closest.len()), (3, 3, 3, 3));
+            assert_eq!((g.hand_at_closest.len(), g.object_start.len()), (3, 3));
             for i in 0..3 {
                 assert!(g.closest[i] <= g.last[i] && g.start[i] > 0.0, "episode {i}: {g:?}");
+                // the dial stays where it started under zero actions, so the approach is between these two points
+                let gap: f64 =
+                    (0..3).map(|k| (g.hand_at_closest[i][k] - g.object_start[i][k]).powi(2)).sum::<f64>().sqrt();
+                assert!((gap - g.hand_closest[i]).abs() < 1e-3, "episode {i}: {gap} against {}", g.hand_closest[i]);
             }
             Ok(())
         })

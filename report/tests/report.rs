@@ -169,15 +169,16 @@ fn failed_episodes_are_told_apart_in_the_report() {
     let dir = write_run(tmp.path(), &RunSpec { evals: &[0.5], ..Default::default() });
     // Four episodes: a success, a failure that never reached the object (hand 0.3 m away), one that reached it
     // and did not move it (0.40 -> 0.395), one that moved it 0.25 m and missed.
-    let line = r#"{"epoch": 10, "success_rate": 0.25, "episodes": 4, "episode_success": [true, false, false, false], "goal_distance": {"start": [0.5, 0.45, 0.4, 0.6], "closest": [0.01, 0.45, 0.395, 0.35], "final": [0.01, 0.45, 0.4, 0.36], "hand_closest": [0.0, 0.3, 0.02, 0.01]}}"#;
+    let line = r#"{"epoch": 10, "success_rate": 0.25, "episodes": 4, "episode_success": [true, false, false, false], "goal_distance": {"start": [0.5, 0.45, 0.4, 0.6], "closest": [0.01, 0.45, 0.395, 0.35], "final": [0.01, 0.45, 0.4, 0.36], "hand_closest": [0.0, 0.3, 0.02, 0.01], "hand_at_closest": [[0.0, 0.65, 0.05], [0.1, 0.65, 0.05], [0.2, 0.65, 0.05], [0.3, 0.65, 0.05]], "object_start": [[0.0, 0.6, 0.02], [0.1, 0.7, 0.02], [0.2, 0.6, 0.02], [0.3, 0.7, 0.02]]}}"#;
     std::fs::write(dir.join("policy/eval.jsonl"), format!("{line}\n")).unwrap();
     let runs = load_runs(&[tmp.path()]).unwrap();
     let md = write(&runs, &tmp.path().join("out"), &Options { plots: false, ..Default::default() }).unwrap().markdown;
     assert!(md.contains("## How the failed episodes ended"), "{md}");
-    // 3 failures, a third of each kind; medians over the failed: hand 0.02, closest 0.395, start 0.45.
+    // 3 failures, a third of each kind; medians over the failed: hand 0.02, closest 0.395, start 0.45. The
+    // gripper's x follows the object's start (slope 1), its y stays at 0.65 whatever the start (slope 0).
     let row = md.lines().find(|l| l.contains("3 of 4")).unwrap_or_else(|| panic!("{md}"));
     let cells: Vec<&str> = row.split('|').map(str::trim).filter(|c| !c.is_empty()).collect();
-    assert_eq!(cells[2..], ["33.3", "33.3", "33.3", "0.020", "0.395", "0.450"], "{row}");
+    assert_eq!(cells[2..], ["33.3", "33.3", "33.3", "0.020", "0.395", "0.450", "1.00 / 0.00"], "{row}");
 
     let plain = tempfile::tempdir().unwrap();
     write_run(plain.path(), &RunSpec { evals: &[0.5], ..Default::default() });

@@ -116,7 +116,8 @@ def history_run(ev):
         tcp = (np.asarray(d.site_xpos[:, right]) + np.asarray(d.site_xpos[:, left])) / 2
         return np.linalg.norm(tcp - np.asarray(state.obs[:, 4:7]), axis=-1)
 
-    dists, reach = [dial_to_goal(state)], []
+    object_start = np.asarray(state.obs[:, 4:7])
+    dists, reach, tcps = [dial_to_goal(state)], [], []
     for t in range(STEPS):
         d = state.pipeline_state
         ap.append(np.concatenate([np.asarray(d.xpos[:, hand]), np.asarray(d.site_xpos[:, right]),
@@ -126,7 +127,10 @@ def history_run(ev):
         state = step(state, jnp.asarray(out["executed_actions"][:, t]))
         dists.append(dial_to_goal(state))
         reach.append(hand_to_dial(state))
-    return out, captured, np.stack(ap, 1), pcs, (np.stack(dists, 1), np.stack(reach, 1))
+        d = state.pipeline_state
+        tcps.append((np.asarray(d.site_xpos[:, right]) + np.asarray(d.site_xpos[:, left])) / 2)
+    return (out, captured, np.stack(ap, 1), pcs,
+            (np.stack(dists, 1), np.stack(reach, 1), np.stack(tcps, 1), object_start))
 
 
 def test_rejects_a_horizon_too_short_for_the_executed_chunk():
@@ -198,13 +202,24 @@ def test_point_clouds_are_the_renderers_at_the_observed_steps(ev, history_run):
 
 
 def test_goal_distances_are_the_replayed_episodes_start_closest_and_final(history_run):
-    out, _, _, _, (dists, reach) = history_run  # [B, 1 + STEPS] after the reset, then after each step; [B, STEPS]
+    out, _, _, _, (dists, reach, _, _) = history_run  # [B, 1 + STEPS]: after the reset, then each step; [B, STEPS]
     np.testing.assert_allclose(out["goal_distance_start"], dists[:, 0], atol=1e-5)
     np.testing.assert_allclose(out["goal_distance_closest"], dists[:, 1:].min(1), atol=1e-5)
     np.testing.assert_allclose(out["goal_distance_final"], dists[:, -1], atol=1e-5)
     assert np.all(dists[:, 0] > 0.07), "the dial starts outside its success radius"
     np.testing.assert_allclose(out["hand_to_object_closest"], reach.min(1), atol=1e-5)
     assert np.all(reach.max(1) - reach.min(1) > 1e-3), "the hand moves relative to the dial"
+
+
+def test_the_gripper_at_its_closest_approach_and_the_objects_start_are_the_replays(history_run):
+    out, _, _, _, (_, reach, tcps, object_start) = history_run  # tcps [B, STEPS, 3] after each step
+    nearest = reach.argmin(1)
+    np.testing.assert_allclose(out["hand_at_closest"], tcps[np.arange(BATCH), nearest], atol=1e-5)
+    np.testing.assert_allclose(out["object_start"], object_start, atol=1e-6)
+    assert out["hand_at_closest"].shape == out["object_start"].shape == (BATCH, 3)
+    # the approach is the reported one: the distance between the two points at that step
+    np.testing.assert_allclose(np.linalg.norm(tcps[np.arange(BATCH), nearest] - object_start, axis=-1),
+                               reach.min(1), atol=1e-3)  # the dial does not move in these 18 steps
 
 
 def test_constant_action_round_trips_the_norm_without_recompiling(ev):

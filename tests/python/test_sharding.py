@@ -102,8 +102,10 @@ def test_sharded_evaluation_equals_the_single_device_one(result):
     assert set(result["evaluate"]) == {
         "success", "first_success", "executed_actions", "agent_pos", "step_success",
         "goal_distance_start", "goal_distance_closest", "goal_distance_final", "hand_to_object_closest",
+        "hand_at_closest", "object_start",
     }
     assert result["evaluate"]["goal_distance_closest"][0] == [4]
+    assert result["evaluate"]["hand_at_closest"][0] == result["evaluate"]["object_start"][0] == [4, 3]
     assert result["evaluate"]["executed_actions"][0] == [4, 20, 4]
     for k, (_, equal) in result["evaluate"].items():
         assert equal, f"`{k}` differs between the sharded and the single-device evaluation"

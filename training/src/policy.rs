@@ -109,8 +109,17 @@ pub struct Evaluation {
 
 /// `g` to 0.1 mm, so the evaluation log stays readable.
 fn rounded(g: &GoalDistances) -> GoalDistances {
-    let r = |v: &[f64]| v.iter().map(|x| (x * 1e4).round() / 1e4).collect();
-    GoalDistances { start: r(&g.start), closest: r(&g.closest), last: r(&g.last), hand_closest: r(&g.hand_closest) }
+    let round = |x: f64| (x * 1e4).round() / 1e4;
+    let r = |v: &[f64]| v.iter().map(|&x| round(x)).collect();
+    let points = |v: &[[f64; 3]]| v.iter().map(|p| p.map(round)).collect();
+    GoalDistances {
+        start: r(&g.start),
+        closest: r(&g.closest),
+        last: r(&g.last),
+        hand_closest: r(&g.hand_closest),
+        hand_at_closest: points(&g.hand_at_closest),
+        object_start: points(&g.object_start),
+    }
 }
 
 /// ", failed episodes (medians): ..." where the evaluation has goal distances and failures.

@@ -7,7 +7,8 @@ agent_pos sizes, seconds per env step, the per-step success signal and the episo
   camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`);
   metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target), and
   metrics['hand_to_object'] the gripper's (between the finger pads, metaworld's tcp_center) to the first
-  observed object.
+  observed object; `positions` gives both points themselves (where the gripper went against where the object
+  was).
 - Adroit (`adroit_env.TASKS`): agent_pos door qpos[4:-2], pen qpos[:-6] (24-d each); action = nu (door 28, pen 24);
   success = metrics['goal_achieved']; an episode succeeds if the goal is achieved at its final step (the
   reference's Adroit rule); the camera is `adroit_env.camera_for(task)`; there is no scripted expert (a trained
@@ -69,6 +70,8 @@ class Suite:
     success_key: str  # the metric holding the per-step success signal
     distance_key: str | None = None  # the metric holding the distance the success thresholds, if the task has one
     reach_key: str | None = None  # the metric holding the hand's distance to the object it must move, if any
+    # batched state -> ([B, 3] gripper, [B, 3] object): the two points `reach_key` measures between, if any
+    positions: Callable[[Any], tuple[jax.Array, jax.Array]] | None = None
 
     def step_success(self, state) -> jax.Array:
         """[B] float: the task's success signal after the step that produced `state`."""
@@ -123,9 +126,13 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
         def agent_pos(d):  # the reference's MetaWorld state: end effector, right and left finger sites
             return jnp.concatenate([d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]], -1)
 
+        def positions(state):  # hand_to_object's two ends: tcp_center and the first observed object (obs[4:7])
+            d = state.pipeline_state
+            return (d.site_xpos[:, right] + d.site_xpos[:, left]) / 2, state.obs[:, 4:7]
+
         return Suite(task, fam, env, camera, float(env.mj_model.opt.timestep) * FRAME_SKIP, env.task.max_steps,
                      env.action_size, 9, ANY, agent_pos, "success", "goal_distance",
-                     "hand_to_object")
+                     "hand_to_object", positions)
     unknown = set(reward_options) - {"door_approach_weight"}
     if unknown:
         raise KeyError(f"unknown reward options {sorted(unknown)} (known: door_approach_weight)")

@@ -63,6 +63,10 @@ _POLICY_TAG = 0xFFFFFFFF
 ActFn = Callable[[Any, dict, jax.Array], dict]
 
 
+# Per-episode points [batch, 3] (MetaWorld): the gripper at its closest approach to the object, the object's start.
+POSITION_KEYS = ("hand_at_closest", "object_start")
+
+
 def policy_key(seed: int, first: int, call: int | jax.Array) -> jax.Array:
     """The rng passed to policy call `call` (0-based chunk index) of the batch whose first episode is `first`."""
     return jax.random.fold_in(_policy_base(seed, first), call)
@@ -200,6 +204,8 @@ class PolicyEvaluator:
             rec["goal_distance"] = dist
         if (reach := self.suite.hand_to_object(state)) is not None:
             rec["hand_to_object"] = reach
+            if self.suite.positions is not None:
+                rec["hand_position"] = self.suite.positions(state)[0]
         if render:
             state, ob = self.observe(state)
             hist = jax.tree.map(lambda h, o: jnp.concatenate([h[:, 1:], o[:, None]], 1), hist, ob)
@@ -235,6 +241,7 @@ class PolicyEvaluator:
 
     def _episodes(self, act_fn: ActFn, params, norm, keys, pkey):
         state = self.venv.reset(keys)
+        object_start = None if self.suite.positions is None else self.suite.positions(state)[1]
         state, ob = self.observe(state)
         hist = jax.tree.map(lambda o: jnp.repeat(o[:, None], self.obs_steps, 1), ob)
 
@@ -254,6 +261,10 @@ class PolicyEvaluator:
                        goal_distance_final=dist[-1])
         if "hand_to_object" in rec:
             out["hand_to_object_closest"] = rec["hand_to_object"].min(0)
+        if "hand_position" in rec:  # where the gripper was at its closest approach, beside where the object began
+            nearest = jnp.argmin(rec["hand_to_object"], 0)  # [B]
+            out["hand_at_closest"] = jnp.take_along_axis(rec["hand_position"], nearest[None, :, None], 0)[0]
+            out["object_start"] = object_start
         if self.record:
             out.update(executed_actions=jnp.swapaxes(rec["action"], 0, 1),
                        agent_pos=jnp.swapaxes(rec["agent_pos"], 0, 1), step_success=jnp.swapaxes(flags, 0, 1))
@@ -272,7 +283,8 @@ class PolicyEvaluator:
         """Episodes first .. first + batch - 1 of `seed` under the policy. Returns numpy arrays: `success` [batch]
         bool (the task's rule), `first_success` [batch] int64 (-1: never), where the task has a goal distance
         `goal_distance_start`, `goal_distance_closest`, `goal_distance_final` and `hand_to_object_closest`
-        [batch] float32, and with record=True
+        [batch] float32 with `hand_at_closest` (the gripper's position at that approach) and `object_start` (the
+        object's after the reset) [batch, 3] float32, and with record=True
         `executed_actions` [batch, max_steps, A] (after clipping) and `agent_pos` [batch, max_steps, S] (before
         each action), float32, and `step_success` [batch, max_steps] bool (the signal after each action)."""
         keys = sharding.shard_keys(episode_keys(seed, first, self.batch), self.mesh)
@@ -281,7 +293,7 @@ class PolicyEvaluator:
                         _policy_base(seed, first))
         res = {"success": np.asarray(out["success"], bool), "first_success": np.asarray(out["first_success"], np.int64)}
         res.update({k: np.asarray(v, np.float32) for k, v in out.items()
-                    if k.startswith(("goal_distance_", "hand_to_object_"))})
+                    if k.startswith(("goal_distance_", "hand_to_object_")) or k in POSITION_KEYS})
         if self.record:
             res["executed_actions"] = np.asarray(out["executed_actions"], np.float32)
             res["agent_pos"] = np.asarray(out["agent_pos"], np.float32)
