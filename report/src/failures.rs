@@ -212,9 +212,10 @@ pub fn section(runs: &[(String, Vec<&Outcomes>)]) -> String {
          finger pads) within {REACHED} m of the object it must move; moved: the object at least {MOVED} m closer \
          to the goal than at the start, by the distance the task's success thresholds. Distances are medians over \
          the failed episodes. Gripper follows the object: over every episode, the slope of the gripper's position \
-         at its closest approach on the object's start position, along the world's x and y: 1 where the gripper \
-         goes where the object is, 0 where it goes to the same place whatever the start (— for runs without the \
-         positions, or an axis the starts do not vary along).\n\n{}\n",
+         at its closest approach on the object's start position (metaworld's obs[4:7]), along the world's x and y: \
+         1 where the gripper goes to that point, 0 where it goes to the same place whatever the start (— for runs \
+         without the positions, or an axis the starts do not vary along). A large object, such as handle-press's \
+         lever, can be worked away from that point, so read it beside the split.\n\n{}\n",
         table(&header, &rows)
     )
 }
