@@ -6,9 +6,9 @@ the table top only (world z above `--above`). Random inits of DP3's PointNet, an
 
     python scripts/probe_first_frame.py sweep [--encoder LABEL=PATH ...] [--episodes 200] [--above 0.01]
 
-Clouds are rendered at `--dense` points (farthest point sampling, as the pipeline does) and then sampled to
-`--points` with or without the table; per channel normalised to [-1, 1] over the episodes, like
-scripts/probe_object.py, whose encoder, random-init and ridge functions this uses.
+Clouds are rendered at `--dense` points and then sampled to `--points` with or without the table, both by the
+pipeline's farthest point sampling; per channel normalised to [-1, 1] over the episodes, like
+scripts/probe_object.py, whose normaliser, encoder, random-init and ridge functions this uses.
 """
 
 from __future__ import annotations
@@ -27,27 +27,18 @@ probe_object = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(probe_object)
 
 
-def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
-    """k points of `points` [N, 3] by farthest point sampling from the first (all of them, repeated, if fewer)."""
-    if len(points) == 0:
-        raise ValueError("no points to sample from")
-    chosen = [0]
-    dist = np.linalg.norm(points - points[0], axis=-1)
-    for _ in range(k - 1):
-        i = int(dist.argmax())
-        chosen.append(i)
-        dist = np.minimum(dist, np.linalg.norm(points - points[i], axis=-1))
-    return points[chosen]
+def sample(clouds: np.ndarray, k: int, floor: float | None = None) -> np.ndarray:
+    """k points of each cloud [E, N, 3] by the pipeline's farthest point sampling
+    (`afro_envs.pointcloud.farthest_point_sample`), over the points higher than `floor` (world z, metres) when
+    given, else over all of them."""
+    import jax  # pylint: disable=import-outside-toplevel
+    import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+    from afro_envs.pointcloud import farthest_point_sample  # pylint: disable=import-outside-toplevel
 
-
-def above(cloud: np.ndarray, height: float) -> np.ndarray:
-    """The points of `cloud` [N, 3] (world frame) higher than `height` metres."""
-    return cloud[cloud[:, 2] > height]
-
-
-def normalised(clouds: np.ndarray) -> np.ndarray:
-    lo, hi = clouds.reshape(-1, 3).min(0), clouds.reshape(-1, 3).max(0)
-    return 2 * (clouds - lo) / np.maximum(hi - lo, 1e-6) - 1
+    pts = jnp.asarray(clouds)
+    valid = jnp.ones(pts.shape[:2], bool) if floor is None else pts[..., 2] > floor
+    idx = jax.vmap(lambda p, v: farthest_point_sample(p, v, k))(pts, valid)
+    return np.take_along_axis(clouds, np.asarray(idx)[..., None], 1)
 
 
 def main() -> None:
@@ -68,8 +59,8 @@ def main() -> None:
     dense, start = rec["point_cloud"][:, 0], rec["obs"][:, 0, 4:7]
     train = np.arange(a.episodes) % a.test_every != 0
     clouds = {
-        "the whole crop": np.stack([farthest_points(c, a.points) for c in dense]),
-        f"above the table (z > {a.above} m)": np.stack([farthest_points(above(c, a.above), a.points) for c in dense]),
+        "the whole crop": sample(dense, a.points),
+        f"above the table (z > {a.above} m)": sample(dense, a.points, a.above),
     }
     encoders = [(f"random init {i}", probe_object.random_pointnet(1000 + i), "") for i in range(a.random)]
     encoders += [(label, *probe_object.load_encoder(path))
@@ -81,7 +72,7 @@ def main() -> None:
     print("|---|---|" + "---|" * len(encoders))
     for name, c in clouds.items():
         near = np.median((np.linalg.norm(c - start[:, None], axis=-1) < 0.03).sum(-1))
-        feats = [probe_object.pointnet(w, prefix, normalised(c)) for _, w, prefix in encoders]
+        feats = [probe_object.pointnet(w, prefix, probe_object.normalised(c)) for _, w, prefix in encoders]
         r2 = [[probe_object.ridge_r2(f, start[:, k:k + 1], train) for k in range(2)] for f in feats]
         print(f"| {name} | {near:.0f} | " + " | ".join(f"{x:.3f} / {y:.3f}" for x, y in r2) + " |")
 

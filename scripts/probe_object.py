@@ -70,6 +70,12 @@ def load_encoder(path: str) -> tuple[dict, str]:
     raise SystemExit(f"{path}: no PointNet encoder in it (keys: {', '.join(sorted(w)[:6])}, ...)")
 
 
+def normalised(clouds: np.ndarray) -> np.ndarray:
+    """Clouds [..., P, 3] per channel to [-1, 1] over all of them (the pipeline's 'limits' normaliser)."""
+    lo, hi = clouds.reshape(-1, 3).min(0), clouds.reshape(-1, 3).max(0)
+    return 2 * (clouds - lo) / np.maximum(hi - lo, 1e-6) - 1
+
+
 def ridge_r2(x: np.ndarray, y: np.ndarray, train: np.ndarray, alpha: float = 1.0) -> float:
     """Mean test R² over y's dimensions of a ridge fit on the standardised features of the train rows."""
     mu, sd = x[train].mean(0), x[train].std(0) + 1e-8
@@ -105,9 +111,7 @@ def main() -> None:
     clouds = rec["point_cloud"][:, ::a.every]  # [E, T', P, 3]
     obs = rec["obs"][:, ::a.every]
     e, t = clouds.shape[:2]
-    flat = clouds.reshape(e * t, a.points, 3)
-    lo, hi = flat.reshape(-1, 3).min(0), flat.reshape(-1, 3).max(0)
-    flat = 2 * (flat - lo) / np.maximum(hi - lo, 1e-6) - 1
+    flat = normalised(clouds.reshape(e * t, a.points, 3))
     episode = np.repeat(np.arange(e), t)
     train = episode % a.test_every != 0
     obj = obs[..., 4:7].reshape(e * t, 3)

@@ -273,7 +273,13 @@ mod tests {
         let follows = Outcomes {
             hand_at_closest: vec![[0.0, 0.6, 0.0], [0.1, 0.7, 0.0], [0.2, 0.65, 0.0]],
             object_start: vec![[0.0, 0.6, 0.02], [0.1, 0.7, 0.02], [0.2, 0.65, 0.02]],
-            ..Outcomes { success: vec![true; 3], start: vec![0.5; 3], closest: vec![0.0; 3], ..o.clone() }
+            ..Outcomes {
+                success: vec![true; 3],
+                start: vec![0.5; 3],
+                closest: vec![0.0; 3],
+                hand_closest: vec![0.0; 3],
+                ..o.clone()
+            }
         };
         let [x, y] = breakdown([&follows]).unwrap().aim.unwrap();
         assert!((x.unwrap() - 1.0).abs() < 1e-12 && (y.unwrap() - 1.0).abs() < 1e-12);

@@ -5,7 +5,6 @@ import importlib.util
 import pathlib
 
 import numpy as np
-import pytest
 
 _ROOT = pathlib.Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("probe_first_frame", _ROOT / "scripts" / "probe_first_frame.py")
@@ -13,20 +12,14 @@ probe_first_frame = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(probe_first_frame)
 
 
-def test_farthest_points_take_the_far_end_then_the_middle():
-    # On a line at 0, 0.1, ..., 1.0 from the first point: the far end (1.0), then the middle (0.5), then a quarter.
-    line = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], -1)
-    picked = probe_first_frame.farthest_points(line, 4)[:, 0]
-    np.testing.assert_allclose(picked[:3], [0.0, 1.0, 0.5])
-    # then one of the four points 0.2 from every pick so far (0.25 and 0.75 are not on the grid)
-    assert np.isclose(picked[3], [0.2, 0.3, 0.7, 0.8]).any(), picked
-    assert probe_first_frame.farthest_points(line[:2], 3).shape == (3, 3)  # fewer points: repeats
-    with pytest.raises(ValueError, match="no points"):
-        probe_first_frame.farthest_points(line[:0], 3)
-
-
-def test_the_table_free_cloud_keeps_only_points_above_the_floor():
-    cloud = np.array([[0, 0.6, 0.0], [0.1, 0.6, 0.004], [0, 0.65, 0.03], [0.2, 0.5, 0.3]])
-    np.testing.assert_array_equal(probe_first_frame.above(cloud, 0.01), cloud[2:])
-    n = probe_first_frame.normalised(cloud[None])
-    assert n.min() == -1 and n.max() == 1
+def test_sampling_keeps_only_points_above_the_floor_farthest_first():
+    # Two clouds: table points at z = 0 and 0.004 and a vertical line above the floor at z = 0.02, 0.1, ..., 0.5.
+    line = [[0.1, 0.6, z] for z in (0.02, 0.1, 0.2, 0.3, 0.4, 0.5)]
+    cloud = np.array([[[0.0, 0.6, 0.0], [0.3, 0.9, 0.004]] + line] * 2)
+    kept = probe_first_frame.sample(cloud, 3, floor=0.01)
+    # from the first point above the floor (z 0.02), the farthest (0.5), then the one farthest from both: 0.3
+    # (0.2 from 0.5; 0.2 is 0.18 from 0.02)
+    np.testing.assert_allclose(kept[..., 2], [[0.02, 0.5, 0.3]] * 2, atol=1e-6)
+    # without a floor the table points count: from the first point (z 0), the far corner of the line comes next
+    whole = probe_first_frame.sample(cloud, 2)
+    np.testing.assert_allclose(whole[0], [[0.0, 0.6, 0.0], [0.1, 0.6, 0.5]])
