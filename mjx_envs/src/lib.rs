@@ -33,7 +33,8 @@ impl PointFrame {
 }
 
 /// Which MetaWorld scene the demos and the evaluation are built in: metaworld 3.1.1's (the default), or with
-/// the reference's differences switched on. Both switches change MetaWorld scenes only; Adroit takes the default.
+/// the reference's differences switched on, or with the table left out of the clouds (beyond the reference). The
+/// switches change MetaWorld scenes only; Adroit takes the default.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Scene {
     /// Keep the wall round the table top (metaworld 3.1.1's scene) or leave it out (the reference's bundled
@@ -42,11 +43,14 @@ pub struct Scene {
     /// The clouds see MetaWorld's visible sites (its target marker among them), as the reference's OpenGL
     /// renderer draws them; the physics is unchanged.
     pub render_sites: bool,
+    /// The clouds keep the table top (the reference's crop, whose floor lies at the table's lowest point) or
+    /// start just above it, so only the robot and what stands on the table are sampled; physics is unchanged.
+    pub table_in_cloud: bool,
 }
 
 impl Default for Scene {
     fn default() -> Self {
-        Scene { retaining_wall: true, render_sites: false }
+        Scene { retaining_wall: true, render_sites: false, table_in_cloud: true }
     }
 }
 
@@ -55,7 +59,8 @@ impl Scene {
     pub(crate) fn set_kwargs(&self, kw: &pyo3::Bound<'_, pyo3::types::PyDict>) -> pyo3::PyResult<()> {
         use pyo3::types::PyDictMethods;
         kw.set_item("retaining_wall", self.retaining_wall)?;
-        kw.set_item("render_sites", self.render_sites)
+        kw.set_item("render_sites", self.render_sites)?;
+        kw.set_item("table_in_cloud", self.table_in_cloud)
     }
 }
 

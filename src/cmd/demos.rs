@@ -40,6 +40,10 @@ pub struct Args {
     /// renderer does.
     #[arg(long)]
     pub render_sites: bool,
+    /// Crop MetaWorld's clouds just above the table top, which the reference's crop keeps (beyond the paper);
+    /// evaluation then crops alike.
+    #[arg(long)]
+    pub no_table_in_cloud: bool,
     /// Record the scripted expert's actions as metaworld's `get_action` returns them, before the clip to [-1, 1]
     /// the env applies anyway (what the reference records).
     #[arg(long)]
@@ -86,7 +90,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         batch: a.batch,
         points: a.points,
         frame: a.frame,
-        scene: afro_envs::Scene { retaining_wall: !a.no_retaining_wall, render_sites: a.render_sites },
+        scene: afro_envs::Scene {
+            retaining_wall: !a.no_retaining_wall,
+            render_sites: a.render_sites,
+            table_in_cloud: !a.no_table_in_cloud,
+        },
         steps: a.steps,
         min_success_steps: a.min_success_steps,
         max_tries_per_episode: a.max_tries_per_episode,

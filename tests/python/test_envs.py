@@ -177,6 +177,32 @@ def test_the_retaining_wall_can_be_left_out_as_the_reference_scene_does(push_env
         suite.build("adroit-door", 1, points=0, retaining_wall=False)
 
 
+def test_clouds_without_the_table_keep_the_object_and_drop_the_table_top():
+    """The reference's crop floor lies at the table's lowest point, so about half of a 512-point cloud is table
+    top (world z = 0); `table_in_cloud=False` raises it just above, and those points go to what stands on it."""
+
+    def first_cloud(task, keep):
+        s = suite.build(task, 1, points=512, table_in_cloud=keep)
+        st = jax.jit(s.env.reset)(jax.random.key(0))
+        batched = jax.jit(jax.vmap(lambda _: st.pipeline_state))(jnp.arange(1))
+        r = pointcloud.PointCloudRenderer(s.env.mj_model, s.env.mjx_model, 1, s.camera)
+        depth, _ = jax.jit(r.depth)(batched)
+        return np.asarray(jax.jit(r.points)(depth, batched)[0]), np.asarray(st.obs[4:7]), s.camera
+
+    with_table, obj, cam = first_cloud("sweep", True)
+    without, obj_again, raised = first_cloud("sweep", False)
+    np.testing.assert_array_equal(obj, obj_again)  # the same start: only the crop differs
+    assert cam.crop_min[2] == -0.795 and raised.crop_min == (*cam.crop_min[:2], pointcloud.ABOVE_TABLE_CROP_Z)
+    assert (with_table[:, 2] < 0.005).mean() > 0.4, "the reference's crop keeps the table top"
+    assert without.shape == (512, 3) and without[:, 2].min() > 0.005, "no point on the table top"
+    near = [(np.linalg.norm(c - obj, axis=1) < 0.05).sum() for c in (with_table, without)]
+    assert near[1] > near[0] >= 3, f"the puck's points within 5 cm: {near}"
+    with pytest.raises(ValueError, match="table_in_cloud is a MetaWorld crop option"):
+        suite.build("adroit-door", 1, points=0, table_in_cloud=False)
+    with pytest.raises(ValueError, match="already above the table top"):
+        pointcloud.above_table(raised)
+
+
 def test_render_sites_draws_the_target_marker_where_metaworld_moves_it_and_leaves_the_physics_alone():
     """metaworld moves its `goal` site to the task's target after every step (not at reset); the reference's
     OpenGL depth render draws sites, ours draws geoms, so render_sites adds a massless, collision-free copy."""

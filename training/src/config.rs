@@ -101,6 +101,10 @@ pub struct DemosConfig {
     /// metaworld moves to each episode's goal), as the reference's OpenGL renderer draws them (`true`); our
     /// renderer otherwise draws geoms only (`false`). Physics is the same either way. MetaWorld only.
     pub render_sites: bool,
+    /// Clouds keep MetaWorld's table top (`true`: the reference's crop, whose floor z >= -0.795 in its frame lies
+    /// at the table's lowest point) or are cropped just above it (`false`, beyond the paper: the points go to the
+    /// robot and what stands on the table). Physics is the same either way. MetaWorld only.
+    pub table_in_cloud: bool,
     /// Record MetaWorld's scripted experts' actions clipped to [-1, 1], as the env executes them (`true`), or as
     /// metaworld's `get_action` returns them (`false`: what the reference records, with gains of 10-25 often
     /// several times past 1; the env clips before acting, so the episodes are the same). What the policy
@@ -120,7 +124,11 @@ pub struct DemosConfig {
 impl DemosConfig {
     /// The scene demos and evaluation are built in.
     pub fn scene(&self) -> afro_envs::Scene {
-        afro_envs::Scene { retaining_wall: self.retaining_wall, render_sites: self.render_sites }
+        afro_envs::Scene {
+            retaining_wall: self.retaining_wall,
+            render_sites: self.render_sites,
+            table_in_cloud: self.table_in_cloud,
+        }
     }
 
     pub fn expert_path(&self, task: &str) -> PathBuf {
@@ -137,6 +145,7 @@ impl Default for DemosConfig {
             point_frame: afro_envs::PointFrame::World,
             retaining_wall: afro_envs::Scene::default().retaining_wall,
             render_sites: afro_envs::Scene::default().render_sites,
+            table_in_cloud: afro_envs::Scene::default().table_in_cloud,
             clip_actions: true,
             min_success_steps: None,
             seed: 0,
@@ -721,6 +730,13 @@ mod tests {
     }
 
     #[test]
+    fn clouds_keep_the_table_unless_told_otherwise() {
+        assert!(RunConfig::parse("", &[]).unwrap().demos.table_in_cloud, "the reference's crop keeps it");
+        let r = RunConfig::parse("", &["demos.table_in_cloud=false".into()]).unwrap();
+        assert!(!r.demos.table_in_cloud && !r.demos.scene().table_in_cloud);
+    }
+
+    #[test]
     fn demos_record_clipped_expert_actions_unless_told_otherwise() {
         assert!(RunConfig::parse("", &[]).unwrap().demos.clip_actions);
         assert!(!RunConfig::parse("", &["demos.clip_actions=false".into()]).unwrap().demos.clip_actions);
@@ -746,6 +762,7 @@ mod tests {
             ("demos.retaining_wall", "\"no\""),
             ("demos.render_sites", "1"),
             ("demos.clip_actions", "\"raw\""),
+            ("demos.table_in_cloud", "0"),
         ] {
             let e = format!("{:#}", RunConfig::parse("", &[format!("{key}={value}")]).unwrap_err());
             let leaf = key.rsplit('.').next().unwrap();

@@ -43,6 +43,8 @@ struct Identity<'a> {
     retaining_wall: bool,
     #[serde(skip_serializing_if = "is_false")]
     render_sites: bool,
+    #[serde(skip_serializing_if = "is_true")]
+    table_in_cloud: bool,
     /// Whether the demos' actions, which the policy learns to predict, are the clipped ones (the default, not
     /// written) or metaworld's unclipped ones: remade demos of the other kind have the same name and frames.
     #[serde(skip_serializing_if = "is_true")]
@@ -76,6 +78,7 @@ impl<'a> Identity<'a> {
             point_frame: cfg.demos.point_frame,
             retaining_wall: cfg.demos.retaining_wall,
             render_sites: cfg.demos.render_sites,
+            table_in_cloud: cfg.demos.table_in_cloud,
             clip_actions: cfg.demos.clip_actions,
             policy: &cfg.policy,
             model,
@@ -623,6 +626,7 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     let scene = afro_envs::Scene {
         retaining_wall: stored_bool("retaining_wall", before.retaining_wall)?,
         render_sites: stored_bool("render_sites", before.render_sites)?,
+        table_in_cloud: stored_bool("table_in_cloud", before.table_in_cloud)?,
     };
     let compute: Compute = stored_or_default(&identity, "compute", path)?;
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
@@ -706,12 +710,17 @@ mod tests {
         let mut cfg = RunConfig::default();
         let plain = identity_text(&cfg);
         // Policies trained before the switches existed keep their identity, so they resume.
-        for key in ["retaining_wall", "render_sites", "clip_actions"] {
+        for key in ["retaining_wall", "render_sites", "clip_actions", "table_in_cloud"] {
             assert!(!plain.contains(key), "{key} in the default identity:\n{plain}");
         }
         cfg.demos.clip_actions = false;
         let raw = identity_text(&cfg);
         assert!(raw.contains("clip_actions = false"), "{raw}");
         assert_ne!(raw, plain, "demos of unclipped actions train another policy");
+        cfg.demos.clip_actions = true;
+        cfg.demos.table_in_cloud = false;
+        let no_table = identity_text(&cfg);
+        assert!(no_table.contains("table_in_cloud = false"), "{no_table}");
+        assert_ne!(no_table, plain, "clouds without the table train another policy");
     }
 }

@@ -245,6 +245,7 @@ fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
     for (key, before, want) in [
         (crate::demos::RETAINING_WALL_KEY, before.retaining_wall, d.retaining_wall),
         (crate::demos::RENDER_SITES_KEY, before.render_sites, d.render_sites),
+        (crate::demos::TABLE_IN_CLOUD_KEY, before.table_in_cloud, d.table_in_cloud),
         (crate::demos::CLIP_ACTIONS_KEY, true, d.clip_actions),
     ] {
         let have = info.extra.get(key).map_or_else(|| before.to_string(), String::clone);
@@ -316,6 +317,12 @@ mod tests {
         let err = check_demos(&cfg, &data).unwrap_err().to_string();
         assert!(err.contains("render_sites = false but demos.render_sites = true"), "{err}");
         data.demos.info.extra.insert(crate::demos::RENDER_SITES_KEY.into(), "true".into());
+        check_demos(&cfg, &data).unwrap();
+        // Files without the key kept the table in their clouds.
+        cfg.demos.table_in_cloud = false;
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("table_in_cloud = true but demos.table_in_cloud = false"), "{err}");
+        data.demos.info.extra.insert(crate::demos::TABLE_IN_CLOUD_KEY.into(), "false".into());
         check_demos(&cfg, &data).unwrap();
         // Files without the key hold clipped actions.
         cfg.demos.clip_actions = false;

@@ -54,7 +54,7 @@ class CameraSpec:
     # Rx(-61.4 deg) Ry(-7 deg), which levels corner2's view (DP3/AFRO's MetaWorld frame; measured here: this box
     # keeps the table top and everything on it, and drops the floor and walls).
     crop_rotation: tuple[tuple[float, ...], ...] = tuple(tuple(float(v) for v in row) for row in _rx(-61.4) @ _ry(-7.0))
-    crop_min: tuple[float, float, float] = (-0.5, -1.5, -0.795)
+    crop_min: tuple[float, float, float] = (-0.5, -1.5, -0.795)  # z: the table top's lowest point (it stays in)
     crop_max: tuple[float, float, float] = (1.0, -0.4, 100.0)
     points: int = 512
     # Re-aim: orientation (w, x, y, z) relative to the world body, set with `pos` (None: the scene's).
@@ -70,6 +70,19 @@ class CameraSpec:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+# The table top spans crop-frame z -0.795 to -0.784 across corner2's view (MetaWorld's first frames, measured
+# here), so the reference's bound keeps it; a floor just above it leaves only what stands on the table.
+ABOVE_TABLE_CROP_Z = -0.780
+
+
+def above_table(cam: CameraSpec) -> CameraSpec:
+    """`cam` with its crop floor raised above MetaWorld's table top (beyond the reference, which keeps it)."""
+    if cam.crop_min[2] >= ABOVE_TABLE_CROP_Z:
+        raise ValueError(f"the crop floor z = {cam.crop_min[2]} is already above the table top "
+                         f"(z = {ABOVE_TABLE_CROP_Z}): not MetaWorld's corner2 crop")
+    return dataclasses.replace(cam, crop_min=(cam.crop_min[0], cam.crop_min[1], ABOVE_TABLE_CROP_Z))
 
 
 def add_camera(spec: mujoco.MjSpec, cam: CameraSpec) -> None:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env
 
-from . import adroit_env, registry, tasks
+from . import adroit_env, pointcloud, registry, tasks
 from .pointcloud import WORLD, CameraSpec
 
 METAWORLD, ADROIT = "metaworld", "adroit"
@@ -100,18 +100,25 @@ def episode_success(flags: jax.Array, rule: str) -> jax.Array:
 
 
 def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_options: dict | None = None,
-          frame: str = WORLD, retaining_wall: bool = True, render_sites: bool = False) -> Suite:
+          frame: str = WORLD, retaining_wall: bool = True, render_sites: bool = False,
+          table_in_cloud: bool = True) -> Suite:
     """The task's environment for `batch` worlds with its default camera (none for points = 0), its clouds in
     `frame`. `reward_options`: AdroitEnv's training-reward keywords (door_approach_weight); success never depends
     on them. `retaining_wall`: a MetaWorld scene keeps the wall round its table top (metaworld 3.1.1's) or leaves
     it out (the reference's bundled MetaWorld); Adroit scenes have none. `render_sites`: the clouds see
-    MetaWorld's visible sites, the target marker among them, as the reference's OpenGL renderer draws them."""
+    MetaWorld's visible sites, the target marker among them, as the reference's OpenGL renderer draws them.
+    `table_in_cloud=False`: a MetaWorld cloud's crop starts just above the table top, which the reference's keeps
+    (`pointcloud.above_table`); physics is unchanged."""
     fam = family(task)
     if fam != METAWORLD and not retaining_wall:
         raise ValueError(f"task `{task}`: retaining_wall is a MetaWorld scene option; {fam} scenes have no such wall")
     if fam != METAWORLD and render_sites:
         raise ValueError(f"task `{task}`: render_sites is a MetaWorld scene option (Adroit's clouds are its own)")
+    if fam != METAWORLD and not table_in_cloud:
+        raise ValueError(f"task `{task}`: table_in_cloud is a MetaWorld crop option (Adroit's crops are its own)")
     camera = default_camera(task, points, frame)
+    if camera is not None and not table_in_cloud:
+        camera = pointcloud.above_table(camera)
     reward_options = dict(reward_options or {})
     if fam == METAWORLD:
         if reward_options:
