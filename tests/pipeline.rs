@@ -335,6 +335,47 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
     assert!(text(&o).contains("acting with DDIM update diffusers_0_11"), "{}", text(&o));
     let o = eval("ddpm");
     assert!(!o.status.success() && text(&o).contains("unknown DDIM update `ddpm` (textbook, diffusers_0_11)"));
+    // --starts-of: a demo set `afro demos` made gives the episodes (its seed, each kept episode's index). Episodes
+    // 2 and 0 of seed 5 start as the same episodes of a plain evaluation of seed 5.
+    let demos = dir.join("starts.mcap");
+    let info = afro_data::DatasetInfo::new("dial-turn", 5, "afro demos test", 0.0125);
+    let mut w = afro_data::DatasetWriter::create(&demos, info).unwrap();
+    for index in [2u64, 0] {
+        w.begin_episode(afro_data::EpisodeInfo { seed: index, tries: 1, ..Default::default() }).unwrap();
+        common::write_step(&mut w, &[[0.0; 3]; POINTS], &[0.0; 9], &[0.0; 4]);
+        w.end_episode().unwrap();
+    }
+    w.finish().unwrap();
+    let record = |args: &[&str], json: &Path| -> serde_json::Value {
+        let o = afro()
+            .args(["eval", ck.to_str().unwrap(), "--batch", "2", "--json"])
+            .arg(json)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap()
+    };
+    let picked = record(&["--starts-of", demos.to_str().unwrap()], &dir.join("starts.json"));
+    let plain = record(&["--seed", "5", "--episodes", "3"], &dir.join("plain.json"));
+    assert_eq!((picked["episodes"].as_u64(), picked["seed"].as_u64()), (Some(2), Some(5)), "{picked}");
+    assert_eq!(picked["starts_of"].as_str(), demos.to_str(), "{picked}");
+    // Where the dial starts (its goal distance at the start is the same in every episode).
+    let start = |r: &serde_json::Value| -> Vec<[f64; 3]> {
+        serde_json::from_value(r["goal_distance"]["object_start"].clone()).unwrap()
+    };
+    let (p, q) = (start(&picked), start(&plain));
+    assert_eq!((p[0], p[1]), (q[2], q[0]), "{p:?} against {q:?}");
+    assert_ne!(q[0], q[2], "the two starts differ");
+    // Demos another tool wrote have no starts to replay; episodes and a seed beside them are refused.
+    let o = afro()
+        .args(["eval", ck.to_str().unwrap(), "--starts-of"])
+        .arg(out.join("demos/dial-turn.mcap"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success() && text(&o).contains("written by `test`, not `afro demos`"), "{}", text(&o));
+    let o = afro().args(["eval", ck.to_str().unwrap(), "--seed", "1", "--starts-of"]).arg(&demos).output().unwrap();
+    assert!(!o.status.success() && text(&o).contains("cannot be used with"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(dir);
 }
 

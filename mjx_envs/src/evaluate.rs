@@ -236,12 +236,46 @@ impl PolicyEvaluator {
         seed: u64,
         episodes: usize,
     ) -> PyResult<EvalResult> {
+        let batches =
+            (0..episodes).step_by(self.batch.max(1)).map(|first| (first, None, self.batch.min(episodes - first)));
+        self.run_batches(py, act_fn, params, norm, seed, batches)
+    }
+
+    /// The episodes of `seed` at `indices` (a demo set's starts: the index of each kept episode), in that order,
+    /// `batch` at a time; a final partial batch repeats its last index to fill the environments and keeps the
+    /// ones asked for. Consecutive indices from 0 give exactly [`Self::evaluate`]'s episodes.
+    pub fn evaluate_starts(
+        &self,
+        py: Python<'_>,
+        act_fn: &Bound<'_, PyAny>,
+        params: &Bound<'_, PyAny>,
+        norm: &Bound<'_, PyAny>,
+        seed: u64,
+        indices: &[u64],
+    ) -> PyResult<EvalResult> {
+        let batches = indices.chunks(self.batch.max(1)).map(|chunk| {
+            let mut full = chunk.to_vec();
+            full.resize(self.batch, *chunk.last().expect("chunks are not empty"));
+            (0, Some(full), chunk.len())
+        });
+        self.run_batches(py, act_fn, params, norm, seed, batches)
+    }
+
+    /// One Python `evaluate` call per (first episode, or the episode indices; episodes kept) batch.
+    fn run_batches(
+        &self,
+        py: Python<'_>,
+        act_fn: &Bound<'_, PyAny>,
+        params: &Bound<'_, PyAny>,
+        norm: &Bound<'_, PyAny>,
+        seed: u64,
+        batches: impl Iterator<Item = (usize, Option<Vec<u64>>, usize)>,
+    ) -> PyResult<EvalResult> {
         let mut out = EvalResult::default();
         let inner = self.inner.bind(py);
-        let mut first = 0;
-        while first < episodes {
-            let d = inner.call_method1("evaluate", (act_fn, params, norm, seed, first))?.cast_into::<PyDict>()?;
-            let keep = self.batch.min(episodes - first);
+        for (first, indices, keep) in batches {
+            let d =
+                inner.call_method1("evaluate", (act_fn, params, norm, seed, first, indices))?.cast_into::<PyDict>()?;
             out.success.extend(kept::<bool>(&d, "success", keep, self.batch)?);
             out.first_success.extend(kept::<i64>(&d, "first_success", keep, self.batch)?);
             if d.contains(GoalDistances::KEYS[0])? {
@@ -255,7 +289,6 @@ impl PolicyEvaluator {
                     }
                 }
             }
-            first += self.batch;
         }
         Ok(out)
     }
@@ -358,6 +391,15 @@ mod tests {
                 let gap: f64 =
                     (0..3).map(|k| (g.hand_at_closest[i][k] - g.object_start[i][k]).powi(2)).sum::<f64>().sqrt();
                 assert!((gap - g.hand_closest[i]).abs() < 1e-3, "episode {i}: {gap} against {}", g.hand_closest[i]);
+            }
+            // By index: episodes 2, 0 (one batch) and 1 (a batch filled by repeating it) are those episodes.
+            let none = py.None().into_bound(py);
+            let picked = ev.evaluate_starts(py, &policy.getattr("act")?, &params, &none, 0, &[2, 0, 1])?;
+            let p = picked.goal_distance.as_ref().expect("goal distances");
+            assert_eq!(picked.episodes(), 3);
+            for (at, episode) in [(0, 2), (1, 0), (2, 1)] {
+                assert_eq!(p.object_start[at], g.object_start[episode], "index {episode}");
+                assert_eq!(picked.success[at], r.success[episode]);
             }
             Ok(())
         })

@@ -171,6 +171,10 @@ pub struct EvalArgs {
     /// `goal_distance`: the task's distance to its goal at the start, closest and final, in metres), for scripts.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
+    /// Run the episodes this demo set (an `afro demos` MCAP, such as the run's `demos/TASK.mcap`) started from,
+    /// instead of `--episodes` of `--seed`: whether the policy reproduces the demos it was trained on.
+    #[arg(long, value_name = "DEMOS", conflicts_with_all = ["episodes", "seed"])]
+    pub starts_of: Option<PathBuf>,
 }
 
 fn parse_ddim_update(s: &str) -> Result<afro_models::diffusion::DdimUpdate, String> {
@@ -187,6 +191,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     }
     anyhow::ensure!(a.episodes != Some(0) && a.batch != Some(0), "--episodes and --batch must be at least 1");
     anyhow::ensure!(a.checkpoint.exists(), "no checkpoint at {}", a.checkpoint.display());
+    // Read before Python starts, so a wrong file fails at once.
+    let starts =
+        a.starts_of.as_deref().map(afro_training::demos::DemoStarts::read).transpose().context("--starts-of")?;
     with_backend(|py| {
         let t0 = std::time::Instant::now();
         let request = afro_training::policy::EvalRequest {
@@ -197,6 +204,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             devices: a.devices,
             ddim_update: a.ddim_update,
             online: a.online,
+            starts: starts.clone(),
         };
         let e = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let r = &e.result;
@@ -219,6 +227,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
                 "ddim_update": e.ddim_update.name(),
                 "parameters": e.parameters,
                 "seed": e.seed,
+                "starts_of": a.starts_of,
                 "episodes": r.episodes(),
                 "successes": r.successes(),
                 "success_rate": r.success_rate(),

@@ -222,6 +222,23 @@ def test_the_gripper_at_its_closest_approach_and_the_objects_start_are_the_repla
                                reach.min(1), atol=1e-3)  # the dial does not move in these 18 steps
 
 
+def test_episodes_by_index_are_those_of_their_contiguous_batches(ev):
+    """A demo set's starts are episode indices of its seed: evaluated by index, each episode is the one a
+    contiguous evaluation gives at that index (a policy acting on its observations alone, so only the reset
+    differs), and consecutive indices from `first` are exactly the batch of `first` (sampling noise included)."""
+    batches = [ev.evaluate(act_fn, params(1), norm(IDENTITY), SEED, first) for first in (0, 2)]
+    picked = ev.evaluate(act_fn, params(1), norm(IDENTITY), SEED, indices=[3, 1])
+    for key, v in picked.items():
+        np.testing.assert_array_equal(v[0], batches[1][key][1], err_msg=key)
+        np.testing.assert_array_equal(v[1], batches[0][key][1], err_msg=key)
+    noisy = [ev.evaluate(act_fn, params(0), norm(), SEED, 2), ev.evaluate(act_fn, params(0), norm(), SEED, indices=[2, 3])]
+    for key in noisy[0]:
+        np.testing.assert_array_equal(noisy[0][key], noisy[1][key], err_msg=key)
+    assert not np.array_equal(batches[0]["object_start"], batches[1]["object_start"]), "the resets differ by index"
+    with pytest.raises(ValueError, match="2 episode indices"):
+        ev.evaluate(act_fn, params(1), norm(IDENTITY), SEED, indices=[0, 1, 2])
+
+
 def test_constant_action_round_trips_the_norm_without_recompiling(ev):
     ev.evaluate(act_fn, params(2), norm(), SEED)  # compiled by now in any test order
     traces = len(TRACES)

@@ -47,6 +47,34 @@ pub const TABLE_IN_CLOUD_KEY: &str = "table_in_cloud";
 /// they are).
 pub const CLIP_ACTIONS_KEY: &str = "clip_actions";
 
+/// Where a demo set's episodes started: its task, its seed and each kept episode's index among the candidates
+/// (`afro demos` records it as the episode's seed), so an evaluation can replay a policy from the starts it was
+/// trained on (`afro eval --starts-of`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoStarts {
+    pub task: String,
+    pub seed: u64,
+    pub indices: Vec<u64>,
+}
+
+impl DemoStarts {
+    /// Reads the starts of a demo set `afro demos` made; refuses other files (imported or ingested episodes
+    /// have no simulator start to replay).
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let reader = afro_data::DatasetReader::open(path)?;
+        let info = reader.info();
+        anyhow::ensure!(
+            info.generator.starts_with("afro demos"),
+            "{}: written by `{}`, not `afro demos`, so its episodes have no simulator starts to replay",
+            path.display(),
+            info.generator
+        );
+        anyhow::ensure!(reader.num_episodes() > 0, "{}: no episodes", path.display());
+        let indices = reader.episodes().iter().map(|e| e.seed).collect();
+        Ok(DemoStarts { task: info.task.clone(), seed: info.seed, indices })
+    }
+}
+
 /// How making a demo set went; `afro run` keeps it beside the file (`TASK.json`) for runs that reuse the demos.
 #[derive(serde::Serialize, serde::Deserialize)]
 pub struct DemoSummary {
@@ -195,6 +223,36 @@ pub fn collect_on(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn demo_starts_are_the_kept_episodes_candidate_indices_of_the_sets_seed() {
+        let dir = std::env::temp_dir().join(format!("afro-demo-starts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("sweep.mcap");
+        let mut w = DatasetWriter::create(&path, DatasetInfo::new("sweep", 3, "afro demos 0.1.0", 0.0125)).unwrap();
+        // Candidates 1, 4 and 5 kept (0, 2, 3 failed the filter).
+        for index in [1u64, 4, 5] {
+            w.begin_episode(EpisodeInfo { seed: index, tries: 1, success: Some(true), ..Default::default() }).unwrap();
+            w.write_step(&Step {
+                point_cloud: &[[0.0; 3]],
+                agent_pos: &[0.0],
+                action: &[0.0],
+                reward: 0.0,
+                success: true,
+            })
+            .unwrap();
+            w.end_episode().unwrap();
+        }
+        w.finish().unwrap();
+        let starts = DemoStarts::read(&path).unwrap();
+        assert_eq!(starts, DemoStarts { task: "sweep".into(), seed: 3, indices: vec![1, 4, 5] });
+        // The sample file's generator is another tool: refused, naming it.
+        let other = dir.join("sample.mcap");
+        afro_data::sample::write_sample(&other).unwrap();
+        let e = DemoStarts::read(&other).unwrap_err().to_string();
+        assert!(e.contains("afro-data sample") && e.contains("not `afro demos`"), "{e}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
 
     #[test]
     fn adroit_needs_an_expert_file_and_metaworld_refuses_one() {

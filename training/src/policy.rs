@@ -580,6 +580,9 @@ pub struct EvalRequest {
     /// Act with the optimised parameters a `policy.ema` run keeps in `last.safetensors` instead of their
     /// average.
     pub online: bool,
+    /// Run the episodes a demo set started from (its seed and kept episodes) instead of `episodes` of `seed`:
+    /// whether the policy reproduces its own demos.
+    pub starts: Option<crate::demos::DemoStarts>,
 }
 
 /// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
@@ -630,7 +633,12 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     };
     let compute: Compute = stored_or_default(&identity, "compute", path)?;
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
-    let task = match (&request.task, &trained_on) {
+    let asked = match (&request.task, &request.starts) {
+        (Some(t), Some(s)) if *t != s.task => bail!("--task {t}: the demo set whose starts to run is of `{}`", s.task),
+        (Some(t), _) => Some(t.clone()),
+        (None, s) => s.as_ref().map(|s| s.task.clone()),
+    };
+    let task = match (&asked, &trained_on) {
         (Some(t), Some(trained)) if t != trained => {
             eprintln!("warning: {} was trained on `{trained}`, evaluating it on `{t}`", path.display());
             t.clone()
@@ -640,9 +648,12 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         (None, None) => bail!("{} does not record its task: pass --task", path.display()),
     };
     let task = task.as_str();
-    let episodes = request.episodes.unwrap_or(stage.eval_episodes);
+    if request.starts.is_some() && (request.episodes.is_some() || request.seed.is_some()) {
+        bail!("a demo set's starts give the episodes and their seed: leave out --episodes and --seed");
+    }
+    let episodes = request.starts.as_ref().map_or(request.episodes.unwrap_or(stage.eval_episodes), |s| s.indices.len());
     let batch = request.batch.unwrap_or(stage.eval_batch).min(episodes);
-    let seed = request.seed.unwrap_or(stage.eval_seed);
+    let seed = request.starts.as_ref().map_or(request.seed.unwrap_or(stage.eval_seed), |s| s.seed);
     let norm: Normalizer = serde_json::from_str(&ck.meta.normalizer)
         .with_context(|| format!("{}: the stored normaliser", path.display()))?;
     let opts = compute.options();
@@ -674,10 +685,12 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     };
     let acting = Acting::get(py, &settings, &model)?;
     let norms = norm_dict(py, &norm)?;
-    let result = acting
-        .evaluator
-        .evaluate(py, acting.act.apply_fn.bind(py).as_any(), params.as_any(), norms.as_any(), seed, episodes)
-        .map_err(describe)?;
+    let (act, params, norms) = (acting.act.apply_fn.bind(py), params.as_any(), norms.as_any());
+    let result = match &request.starts {
+        None => acting.evaluator.evaluate(py, act.as_any(), params, norms, seed, episodes),
+        Some(s) => acting.evaluator.evaluate_starts(py, act.as_any(), params, norms, seed, &s.indices),
+    }
+    .map_err(describe)?;
     Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, parameters, seed, result })
 }
 

@@ -52,7 +52,7 @@ from afro_envs import suite
 from afro_envs.pointcloud import WORLD, PointCloudRenderer
 
 from . import sharding
-from .rollout import episode_keys
+from .rollout import episode_keys_at
 
 # MetaWorld's sizes (`prepare_norm`'s defaults); an evaluator uses its task's (`suite`).
 AGENT_POS_DIM = 9
@@ -280,18 +280,26 @@ class PolicyEvaluator:
 
     # -- public -------------------------------------------------------------------------------------------------
 
-    def evaluate(self, act_fn: ActFn, params, norm: dict | None, seed: int, first: int = 0) -> dict[str, np.ndarray]:
-        """Episodes first .. first + batch - 1 of `seed` under the policy. Returns numpy arrays: `success` [batch]
+    def evaluate(self, act_fn: ActFn, params, norm: dict | None, seed: int, first: int = 0,
+                 indices=None) -> dict[str, np.ndarray]:
+        """Episodes first .. first + batch - 1 of `seed` under the policy, or the `batch` episodes `indices` of it
+        (any order, repeats allowed: a demo set's starts; the policy's noise hangs off the first index as off
+        `first`, so consecutive indices from `first` give exactly the episodes of `first`). Returns numpy arrays: `success` [batch]
         bool (the task's rule), `first_success` [batch] int64 (-1: never), where the task has a goal distance
         `goal_distance_start`, `goal_distance_closest`, `goal_distance_final` and `hand_to_object_closest`
         [batch] float32 with `hand_at_closest` (the gripper's position at that approach) and `object_start` (the
         object's after the reset) [batch, 3] float32, and with record=True
         `executed_actions` [batch, max_steps, A] (after clipping) and `agent_pos` [batch, max_steps, S] (before
         each action), float32, and `step_success` [batch, max_steps] bool (the signal after each action)."""
-        keys = sharding.shard_keys(episode_keys(seed, first, self.batch), self.mesh)
+        if indices is None:
+            indices = np.arange(first, first + self.batch)
+        indices = np.asarray(indices)
+        if indices.shape != (self.batch,) or indices.min() < 0:
+            raise ValueError(f"indices: {self.batch} episode indices >= 0 (one per environment), got {indices.tolist()}")
+        keys = sharding.shard_keys(episode_keys_at(seed, indices), self.mesh)
         params = sharding.for_rollout(params, self.mesh)
         out = self._run(act_fn, params, prepare_norm(norm, self.agent_pos_dim, self.action_dim), keys,
-                        _policy_base(seed, first))
+                        _policy_base(seed, int(indices[0])))
         res = {"success": np.asarray(out["success"], bool), "first_success": np.asarray(out["first_success"], np.int64)}
         res.update({k: np.asarray(v, np.float32) for k, v in out.items()
                     if k.startswith(("goal_distance_", "hand_to_object_")) or k in POSITION_KEYS})

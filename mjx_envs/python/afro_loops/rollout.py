@@ -22,8 +22,13 @@ from . import sharding
 
 
 def episode_keys(seed: int, first: int, count: int) -> jax.Array:
+    return episode_keys_at(seed, np.arange(first, first + count))
+
+
+def episode_keys_at(seed: int, indices) -> jax.Array:
+    """The reset keys of episodes `indices` of `seed` (the demos record each kept episode's index)."""
     base = jax.random.key(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(first, first + count))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices, jnp.int32))
 
 
 class ExpertCollector:
