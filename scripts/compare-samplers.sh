@@ -4,9 +4,11 @@
 # textbook|diffusers_0_11`) on the same episodes, into OUT/samplers.md (a table) and OUT/samplers.jsonl. PAIR=ema:
 # a `policy.ema` run's averaged parameters against its optimised ones (`afro eval --online`; `last.safetensors`
 # only) on the same episodes, into OUT/average.md and OUT/average.jsonl. PAIR=starts: the demos' own initial
-# states (episodes 0..EPISODES-1 of the demos' seed DEMO_SEED, default 0, which are the training episodes when the
-# demos kept every candidate: `demos/TASK.json` says kept = candidates) against as many fresh ones of SEED, into
-# OUT/starts.md and OUT/starts.jsonl: does the policy reproduce its own demos, or fail there too?
+# states against EPISODES fresh ones of SEED, into OUT/starts.md and OUT/starts.jsonl: does the policy reproduce
+# its own demos, or fail there too? The demos' starts are those of the checkpoint's run's demo set
+# (RUN/demos/TASK.mcap for RUN/TASK/METHOD/seedN/policy/CK: `afro eval --starts-of`, every kept episode whatever
+# the filter dropped), or with DEMO_SEED set (or no such file) episodes 0..EPISODES-1 of that seed, which are
+# the training episodes only when the demos kept every candidate.
 #   [PAIR=ddim|ema|starts EPISODES=50 SEED=1000 DEMO_SEED=0] [AFRO="python3 -m afro"] scripts/compare-samplers.sh OUT CHECKPOINT...
 # (AFRO: the command that runs afro, target/release/afro here; on the device the wheel's `python3 -m afro`.)
 set -euo pipefail
@@ -29,7 +31,13 @@ for ck in "$@"; do
     # `afro eval --json` writes the result as one object; the .jsonl takes it as one line, tagged with the choice.
     rm -f "$out/eval.json"
     # shellcheck disable=SC2086
-    "${afro[@]}" eval "$ck" --episodes "$episodes" --seed "${seeds[$i]}" ${choices[$i]} --json "$out/eval.json" 2>&1 \
+    demos=$(dirname "$(dirname "$(dirname "$(dirname "$(dirname "$ck")")")")")/demos/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$ck")")")")").mcap
+    if [ "$pair" = starts ] && [ "$i" = 0 ] && [ -z "${DEMO_SEED:-}" ] && [ -f "$demos" ]; then
+      episodes_of=(--starts-of "$demos")
+    else
+      episodes_of=(--episodes "$episodes" --seed "${seeds[$i]}")
+    fi
+    "${afro[@]}" eval "$ck" "${episodes_of[@]}" ${choices[$i]} --json "$out/eval.json" 2>&1 \
       | grep ' success ' | tail -1
     python3 -c 'import json, sys; r = json.load(open(sys.argv[1])); r["choice"] = sys.argv[2]; print(json.dumps(r))' \
       "$out/eval.json" "${labels[$i]}" >> "$out/$name.jsonl"
