@@ -224,9 +224,8 @@ impl PolicyEvaluator {
         })
     }
 
-    /// Episodes `0 .. episodes` of `seed` under the policy, `batch` at a time (a final partial batch runs a full
-    /// batch and keeps its first episodes). `norm`: a dict {"point_cloud", "agent_pos", "action"} of
-    /// (scale, offset) or None, normalised = x * scale + offset.
+    /// `episodes` of `seed` under the policy, `batch` at a time. `norm`: a dict {"point_cloud", "agent_pos",
+    /// "action"} of (scale, offset) or None, normalised = x * scale + offset.
     pub fn evaluate(
         &self,
         py: Python<'_>,
@@ -234,64 +233,53 @@ impl PolicyEvaluator {
         params: &Bound<'_, PyAny>,
         norm: &Bound<'_, PyAny>,
         seed: u64,
-        episodes: usize,
-    ) -> PyResult<EvalResult> {
-        let batches =
-            (0..episodes).step_by(self.batch.max(1)).map(|first| (first, None, self.batch.min(episodes - first)));
-        self.run_batches(py, act_fn, params, norm, seed, batches)
-    }
-
-    /// The episodes of `seed` at `indices` (a demo set's starts: the index of each kept episode), in that order,
-    /// `batch` at a time; a final partial batch repeats its last index to fill the environments and keeps the
-    /// ones asked for. Consecutive indices from 0 give exactly [`Self::evaluate`]'s episodes.
-    pub fn evaluate_starts(
-        &self,
-        py: Python<'_>,
-        act_fn: &Bound<'_, PyAny>,
-        params: &Bound<'_, PyAny>,
-        norm: &Bound<'_, PyAny>,
-        seed: u64,
-        indices: &[u64],
-    ) -> PyResult<EvalResult> {
-        let batches = indices.chunks(self.batch.max(1)).map(|chunk| {
-            let mut full = chunk.to_vec();
-            full.resize(self.batch, *chunk.last().expect("chunks are not empty"));
-            (0, Some(full), chunk.len())
-        });
-        self.run_batches(py, act_fn, params, norm, seed, batches)
-    }
-
-    /// One Python `evaluate` call per (first episode, or the episode indices; episodes kept) batch.
-    fn run_batches(
-        &self,
-        py: Python<'_>,
-        act_fn: &Bound<'_, PyAny>,
-        params: &Bound<'_, PyAny>,
-        norm: &Bound<'_, PyAny>,
-        seed: u64,
-        batches: impl Iterator<Item = (usize, Option<Vec<u64>>, usize)>,
+        episodes: Episodes<'_>,
     ) -> PyResult<EvalResult> {
         let mut out = EvalResult::default();
         let inner = self.inner.bind(py);
+        let batch = self.batch.max(1);
+        // (the first episode, or the episode indices; how many of the batch's episodes to keep)
+        let batches: Vec<(usize, Option<Vec<u64>>, usize)> = match episodes {
+            Episodes::First(n) => (0..n).step_by(batch).map(|first| (first, None, batch.min(n - first))).collect(),
+            Episodes::At(indices) => indices
+                .chunks(batch)
+                .map(|chunk| {
+                    let mut full = chunk.to_vec();
+                    full.resize(batch, *chunk.last().expect("chunks are not empty"));
+                    (0, Some(full), chunk.len())
+                })
+                .collect(),
+        };
         for (first, indices, keep) in batches {
             let d =
                 inner.call_method1("evaluate", (act_fn, params, norm, seed, first, indices))?.cast_into::<PyDict>()?;
-            out.success.extend(kept::<bool>(&d, "success", keep, self.batch)?);
-            out.first_success.extend(kept::<i64>(&d, "first_success", keep, self.batch)?);
+            out.success.extend(kept::<bool>(&d, "success", keep, batch)?);
+            out.first_success.extend(kept::<i64>(&d, "first_success", keep, batch)?);
             if d.contains(GoalDistances::KEYS[0])? {
                 let g = out.goal_distance.get_or_insert_with(GoalDistances::default);
                 for (key, column) in GoalDistances::KEYS.into_iter().zip(g.columns()) {
-                    column.extend(kept::<f64>(&d, key, keep, self.batch)?);
+                    column.extend(kept::<f64>(&d, key, keep, batch)?);
                 }
                 for (key, column) in GoalDistances::POSITION_KEYS.into_iter().zip(g.position_columns()) {
                     if d.contains(key)? {
-                        column.extend(kept::<[f64; 3]>(&d, key, keep, self.batch)?);
+                        column.extend(kept::<[f64; 3]>(&d, key, keep, batch)?);
                     }
                 }
             }
         }
         Ok(out)
     }
+}
+
+/// Which episodes of a seed an evaluation runs.
+#[derive(Clone, Copy, Debug)]
+pub enum Episodes<'a> {
+    /// Episodes `0 .. n` (a final partial batch runs a full batch and keeps its first episodes).
+    First(usize),
+    /// The episodes at these indices, in this order (a demo set's starts: the index of each kept episode); a
+    /// final partial batch repeats its last index to fill the environments and keeps the ones asked for.
+    /// Consecutive indices from 0 give exactly `First`'s episodes.
+    At(&'a [u64]),
 }
 
 fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
@@ -362,7 +350,7 @@ mod tests {
     #[test]
     #[ignore]
     fn evaluates_a_partial_final_batch() {
-        use super::PolicyEvaluator;
+        use super::{Episodes, PolicyEvaluator};
         use pyo3::prelude::*;
         afro_lowering::pyenv::start_python().expect("python");
         Python::attach(|py| -> PyResult<()> {
@@ -375,7 +363,7 @@ mod tests {
             let ev = PolicyEvaluator::with_max_steps(py, "dial-turn", 2, 64, 2, 16, 8, Some(10))?;
             assert_eq!((ev.max_steps, ev.agent_pos_dim, ev.action_dim), (10, 9, 4));
             let params = py.import("numpy")?.call_method1("zeros", (4,))?;
-            let r = ev.evaluate(py, &policy.getattr("act")?, &params, &py.None().into_bound(py), 0, 3)?;
+            let r = ev.evaluate(py, &policy.getattr("act")?, &params, &py.None().into_bound(py), 0, Episodes::First(3))?;
             assert_eq!(r.episodes(), 3);
             assert_eq!(r.first_success.len(), 3);
             for (s, f) in r.success.iter().zip(&r.first_success) {
@@ -394,7 +382,7 @@ mod tests {
             }
             // By index: episodes 2, 0 (one batch) and 1 (a batch filled by repeating it) are those episodes.
             let none = py.None().into_bound(py);
-            let picked = ev.evaluate_starts(py, &policy.getattr("act")?, &params, &none, 0, &[2, 0, 1])?;
+            let picked = ev.evaluate(py, &policy.getattr("act")?, &params, &none, 0, Episodes::At(&[2, 0, 1]))?;
             let p = picked.goal_distance.as_ref().expect("goal distances");
             assert_eq!(picked.episodes(), 3);
             for (at, episode) in [(0, 2), (1, 0), (2, 1)] {

@@ -10,7 +10,7 @@ pub mod evaluate;
 pub mod python;
 pub mod rollout;
 
-pub use evaluate::{EvalResult, PolicyEvaluator};
+pub use evaluate::{Episodes, EvalResult, PolicyEvaluator};
 
 /// The frame point clouds are returned in: the world frame, or the camera-relative crop frame the reference
 /// stores its clouds in (`afro_envs/pointcloud.py`). A policy is evaluated in the frame its demos were made in.

@@ -12,7 +12,7 @@ use crate::policy_ema;
 use crate::stage::{self, Start};
 use crate::windows::{PolicyBatch, PolicyBatchShapes, PolicySampler};
 use afro_dsl::ParamGroup;
-use afro_envs::evaluate::{EvalResult, GoalDistances, PolicyEvaluator};
+use afro_envs::evaluate::{Episodes, EvalResult, GoalDistances, PolicyEvaluator};
 use afro_lowering::{Model, TrainStep};
 use afro_models::policy::{policy_objective, policy_sampler, EncoderMode, PolicyConfig};
 use anyhow::{bail, Context};
@@ -418,7 +418,7 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
         let result = self
             .acting
             .evaluator
-            .evaluate(py, act.as_any(), policy, self.norms.as_any(), eval_seed, p.eval_episodes)
+            .evaluate(py, act.as_any(), policy, self.norms.as_any(), eval_seed, Episodes::First(p.eval_episodes))
             .map_err(afro_lowering::error::py_error(py))
             .context("policy evaluation")?;
         let e = Evaluation {
@@ -686,11 +686,8 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     let acting = Acting::get(py, &settings, &model)?;
     let norms = norm_dict(py, &norm)?;
     let (act, params, norms) = (acting.act.apply_fn.bind(py), params.as_any(), norms.as_any());
-    let result = match &request.starts {
-        None => acting.evaluator.evaluate(py, act.as_any(), params, norms, seed, episodes),
-        Some(s) => acting.evaluator.evaluate_starts(py, act.as_any(), params, norms, seed, &s.indices),
-    }
-    .map_err(describe)?;
+    let which = request.starts.as_ref().map_or(Episodes::First(episodes), |s| Episodes::At(&s.indices));
+    let result = acting.evaluator.evaluate(py, act.as_any(), params, norms, seed, which).map_err(describe)?;
     Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, parameters, seed, result })
 }
 
