@@ -31,7 +31,9 @@ for ck in "$@"; do
     # `afro eval --json` writes the result as one object; the .jsonl takes it as one line, tagged with the choice.
     rm -f "$out/eval.json"
     # shellcheck disable=SC2086
-    demos=$(dirname "$(dirname "$(dirname "$(dirname "$(dirname "$ck")")")")")/demos/$(basename "$(dirname "$(dirname "$(dirname "$(dirname "$ck")")")")").mcap
+    # RUN/TASK/METHOD/seedN/policy/CK -> RUN/demos/TASK.mcap
+    task_dir=${ck%/*/*/*/*}
+    demos=${task_dir%/*}/demos/${task_dir##*/}.mcap
     if [ "$pair" = starts ] && [ "$i" = 0 ] && [ -z "${DEMO_SEED:-}" ] && [ -f "$demos" ]; then
       episodes_of=(--starts-of "$demos")
     else

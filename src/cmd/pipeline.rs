@@ -204,7 +204,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             devices: a.devices,
             ddim_update: a.ddim_update,
             online: a.online,
-            starts: starts.clone(),
+            starts,
         };
         let e = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let r = &e.result;
