@@ -32,9 +32,10 @@ impl PointFrame {
     }
 }
 
-/// Which MetaWorld scene the demos and the evaluation are built in: metaworld 3.1.1's (the default), or with
-/// the reference's differences switched on, or with the table left out of the clouds (beyond the reference). The
-/// switches change MetaWorld scenes only; Adroit takes the default.
+/// Which MetaWorld scene the demos and the evaluation are built in, and what their policies observe:
+/// metaworld 3.1.1's scene and the reference's observation (the default), or with the reference's scene
+/// differences switched on, or (beyond the reference) with the table left out of the clouds or the object's
+/// position added to the state. The switches change MetaWorld tasks only; Adroit takes the default.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Scene {
     /// Keep the wall round the table top (metaworld 3.1.1's scene) or leave it out (the reference's bundled
@@ -46,11 +47,15 @@ pub struct Scene {
     /// The clouds keep the table top (the reference's crop, whose floor lies at the table's lowest point) or
     /// start just above it, so only the robot and what stands on the table are sampled; physics is unchanged.
     pub table_in_cloud: bool,
+    /// agent_pos ends with the first observed object's position (metaworld's obs[4:7]; 12 values instead of 9):
+    /// privileged state the reference's policies never see, a diagnostic of whether a policy fails at finding the
+    /// object in the cloud or at acting on where it is.
+    pub object_in_state: bool,
 }
 
 impl Default for Scene {
     fn default() -> Self {
-        Scene { retaining_wall: true, render_sites: false, table_in_cloud: true }
+        Scene { retaining_wall: true, render_sites: false, table_in_cloud: true, object_in_state: false }
     }
 }
 
@@ -60,7 +65,8 @@ impl Scene {
         use pyo3::types::PyDictMethods;
         kw.set_item("retaining_wall", self.retaining_wall)?;
         kw.set_item("render_sites", self.render_sites)?;
-        kw.set_item("table_in_cloud", self.table_in_cloud)
+        kw.set_item("table_in_cloud", self.table_in_cloud)?;
+        kw.set_item("object_in_state", self.object_in_state)
     }
 }
 

@@ -44,6 +44,10 @@ pub struct Args {
     /// evaluation then crops alike.
     #[arg(long)]
     pub no_table_in_cloud: bool,
+    /// End each step's agent_pos with the object's position (metaworld's obs[4:7]): privileged state beyond
+    /// the paper, a diagnostic; evaluation then observes alike.
+    #[arg(long)]
+    pub object_in_state: bool,
     /// Record the scripted expert's actions as metaworld's `get_action` returns them, before the clip to [-1, 1]
     /// the env applies anyway (what the reference records).
     #[arg(long)]
@@ -94,6 +98,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             retaining_wall: !a.no_retaining_wall,
             render_sites: a.render_sites,
             table_in_cloud: !a.no_table_in_cloud,
+            object_in_state: a.object_in_state,
         },
         steps: a.steps,
         min_success_steps: a.min_success_steps,

@@ -203,6 +203,26 @@ def test_clouds_without_the_table_keep_the_object_and_drop_the_table_top():
         pointcloud.above_table(raised)
 
 
+@pytest.mark.parametrize("task", ["sweep", "stick-push"])
+def test_object_in_state_appends_the_observed_objects_position(task):
+    """`object_in_state=True` (a diagnostic beyond the paper) ends agent_pos with the first observed object's
+    position: metaworld's obs[4:7] at every step of an expert rollout, object moving or not, after the reference's
+    nine values unchanged. stick-push's object is a body, sweep's a freely sliding puck the expert pushes."""
+    from afro_loops.rollout import ExpertCollector  # pylint: disable=import-outside-toplevel
+
+    plain = ExpertCollector(task, 2, points=0, steps=90).collect(seed=3, first=0)
+    oracle_collector = ExpertCollector(task, 2, points=0, steps=90, object_in_state=True)
+    oracle = oracle_collector.collect(seed=3, first=0)
+    assert (oracle_collector.suite.agent_pos_dim, plain["agent_pos"].shape[-1]) == (12, 9)
+    assert oracle["agent_pos"].shape == (2, 90, 12)
+    np.testing.assert_array_equal(oracle["agent_pos"][..., :9], plain["agent_pos"])
+    np.testing.assert_allclose(oracle["agent_pos"][..., 9:], oracle["obs"][..., 4:7], atol=1e-6)
+    moved = np.linalg.norm(oracle["agent_pos"][:, -1, 9:] - oracle["agent_pos"][:, 0, 9:], axis=-1)
+    assert moved.max() > 0.01, f"the expert moves the object in 90 steps: {moved}"
+    with pytest.raises(ValueError, match="object_in_state is a MetaWorld state option"):
+        suite.build("adroit-door", 1, points=0, object_in_state=True)
+
+
 def test_render_sites_draws_the_target_marker_where_metaworld_moves_it_and_leaves_the_physics_alone():
     """metaworld moves its `goal` site to the task's target after every step (not at reset); the reference's
     OpenGL depth render draws sites, ours draws geoms, so render_sites adds a massless, collision-free copy."""

@@ -105,6 +105,10 @@ pub struct DemosConfig {
     /// at the table's lowest point) or are cropped just above it (`false`, beyond the paper: the points go to the
     /// robot and what stands on the table). Physics is the same either way. MetaWorld only.
     pub table_in_cloud: bool,
+    /// agent_pos ends with the first observed object's position (`true`, beyond the paper: metaworld's
+    /// obs[4:7], privileged state, so a policy need not find the object in the cloud; a diagnostic) or is the
+    /// reference's nine values (`false`). MetaWorld only.
+    pub object_in_state: bool,
     /// Record MetaWorld's scripted experts' actions clipped to [-1, 1], as the env executes them (`true`), or as
     /// metaworld's `get_action` returns them (`false`: what the reference records, with gains of 10-25 often
     /// several times past 1; the env clips before acting, so the episodes are the same). What the policy
@@ -128,6 +132,7 @@ impl DemosConfig {
             retaining_wall: self.retaining_wall,
             render_sites: self.render_sites,
             table_in_cloud: self.table_in_cloud,
+            object_in_state: self.object_in_state,
         }
     }
 
@@ -146,6 +151,7 @@ impl Default for DemosConfig {
             retaining_wall: afro_envs::Scene::default().retaining_wall,
             render_sites: afro_envs::Scene::default().render_sites,
             table_in_cloud: afro_envs::Scene::default().table_in_cloud,
+            object_in_state: afro_envs::Scene::default().object_in_state,
             clip_actions: true,
             min_success_steps: None,
             seed: 0,
@@ -737,6 +743,13 @@ mod tests {
     }
 
     #[test]
+    fn the_state_leaves_out_the_object_unless_told_otherwise() {
+        assert!(!RunConfig::parse("", &[]).unwrap().demos.object_in_state, "the reference's agent_pos");
+        let r = RunConfig::parse("", &["demos.object_in_state=true".into()]).unwrap();
+        assert!(r.demos.object_in_state && r.demos.scene().object_in_state);
+    }
+
+    #[test]
     fn demos_record_clipped_expert_actions_unless_told_otherwise() {
         assert!(RunConfig::parse("", &[]).unwrap().demos.clip_actions);
         assert!(!RunConfig::parse("", &["demos.clip_actions=false".into()]).unwrap().demos.clip_actions);
@@ -763,6 +776,7 @@ mod tests {
             ("demos.render_sites", "1"),
             ("demos.clip_actions", "\"raw\""),
             ("demos.table_in_cloud", "0"),
+            ("demos.object_in_state", "\"yes\""),
         ] {
             let e = format!("{:#}", RunConfig::parse("", &[format!("{key}={value}")]).unwrap_err());
             let leaf = key.rsplit('.').next().unwrap();

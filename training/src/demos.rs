@@ -21,7 +21,8 @@ pub struct DemoSettings {
     pub points: usize,
     /// The frame the points are stored in.
     pub frame: afro_envs::PointFrame,
-    /// The scene the demos are made in (see `DemosConfig::retaining_wall`, `render_sites`, `table_in_cloud`).
+    /// The scene the demos are made in and what they observe (see `DemosConfig::retaining_wall`, `render_sites`,
+    /// `table_in_cloud`, `object_in_state`).
     pub scene: afro_envs::Scene,
     /// Steps per episode (None: the task's cap).
     pub steps: Option<usize>,
@@ -43,6 +44,8 @@ pub const RETAINING_WALL_KEY: &str = "retaining_wall";
 pub const RENDER_SITES_KEY: &str = "render_sites";
 /// The key that records whether the clouds kept the table top (absent in earlier files: they did).
 pub const TABLE_IN_CLOUD_KEY: &str = "table_in_cloud";
+/// The key that records whether agent_pos ends with the object's position (absent in earlier files: it does not).
+pub const OBJECT_IN_STATE_KEY: &str = "object_in_state";
 /// The key that records whether the actions are the expert's clipped to [-1, 1] (absent in earlier files:
 /// they are).
 pub const CLIP_ACTIONS_KEY: &str = "clip_actions";
@@ -129,9 +132,9 @@ pub fn collect_on(
     check_expert(task, a.expert.as_deref())?;
     anyhow::ensure!(
         a.scene == afro_envs::Scene::default() || matches!(task, SimTask::MetaWorld(_)),
-        "`{}` is an Adroit task: demos.retaining_wall = false, demos.render_sites = true and \
-         demos.table_in_cloud = false (--no-retaining-wall, --render-sites, --no-table-in-cloud) change MetaWorld \
-         scenes only",
+        "`{}` is an Adroit task: demos.retaining_wall = false, demos.render_sites = true, \
+         demos.table_in_cloud = false and demos.object_in_state = true (--no-retaining-wall, --render-sites, \
+         --no-table-in-cloud, --object-in-state) change MetaWorld tasks only",
         task.name()
     );
     anyhow::ensure!(
@@ -167,6 +170,7 @@ pub fn collect_on(
     info.extra.insert(RETAINING_WALL_KEY.into(), a.scene.retaining_wall.to_string());
     info.extra.insert(RENDER_SITES_KEY.into(), a.scene.render_sites.to_string());
     info.extra.insert(TABLE_IN_CLOUD_KEY.into(), a.scene.table_in_cloud.to_string());
+    info.extra.insert(OBJECT_IN_STATE_KEY.into(), a.scene.object_in_state.to_string());
     info.extra.insert(CLIP_ACTIONS_KEY.into(), a.clip_actions.to_string());
     info.extra.insert("backend".into(), "mjx-warp".into());
     let mut writer = DatasetWriter::create(path, info)?;

@@ -45,6 +45,8 @@ struct Identity<'a> {
     render_sites: bool,
     #[serde(skip_serializing_if = "is_true")]
     table_in_cloud: bool,
+    #[serde(skip_serializing_if = "is_false")]
+    object_in_state: bool,
     /// Whether the demos' actions, which the policy learns to predict, are the clipped ones (the default, not
     /// written) or metaworld's unclipped ones: remade demos of the other kind have the same name and frames.
     #[serde(skip_serializing_if = "is_true")]
@@ -79,6 +81,7 @@ impl<'a> Identity<'a> {
             retaining_wall: cfg.demos.retaining_wall,
             render_sites: cfg.demos.render_sites,
             table_in_cloud: cfg.demos.table_in_cloud,
+            object_in_state: cfg.demos.object_in_state,
             clip_actions: cfg.demos.clip_actions,
             policy: &cfg.policy,
             model,
@@ -630,6 +633,7 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         retaining_wall: stored_bool("retaining_wall", before.retaining_wall)?,
         render_sites: stored_bool("render_sites", before.render_sites)?,
         table_in_cloud: stored_bool("table_in_cloud", before.table_in_cloud)?,
+        object_in_state: stored_bool("object_in_state", before.object_in_state)?,
     };
     let compute: Compute = stored_or_default(&identity, "compute", path)?;
     let trained_on = identity.get("task").and_then(|v| v.as_str()).map(str::to_string);
@@ -720,7 +724,7 @@ mod tests {
         let mut cfg = RunConfig::default();
         let plain = identity_text(&cfg);
         // Policies trained before the switches existed keep their identity, so they resume.
-        for key in ["retaining_wall", "render_sites", "clip_actions", "table_in_cloud"] {
+        for key in ["retaining_wall", "render_sites", "clip_actions", "table_in_cloud", "object_in_state"] {
             assert!(!plain.contains(key), "{key} in the default identity:\n{plain}");
         }
         cfg.demos.clip_actions = false;
@@ -732,5 +736,10 @@ mod tests {
         let no_table = identity_text(&cfg);
         assert!(no_table.contains("table_in_cloud = false"), "{no_table}");
         assert_ne!(no_table, plain, "clouds without the table train another policy");
+        cfg.demos.table_in_cloud = true;
+        cfg.demos.object_in_state = true;
+        let oracle = identity_text(&cfg);
+        assert!(oracle.contains("object_in_state = true"), "{oracle}");
+        assert_ne!(oracle, plain, "a state with the object trains another policy");
     }
 }

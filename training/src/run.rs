@@ -246,6 +246,7 @@ fn check_demos(cfg: &RunConfig, data: &TaskDemos) -> anyhow::Result<()> {
         (crate::demos::RETAINING_WALL_KEY, before.retaining_wall, d.retaining_wall),
         (crate::demos::RENDER_SITES_KEY, before.render_sites, d.render_sites),
         (crate::demos::TABLE_IN_CLOUD_KEY, before.table_in_cloud, d.table_in_cloud),
+        (crate::demos::OBJECT_IN_STATE_KEY, before.object_in_state, d.object_in_state),
         (crate::demos::CLIP_ACTIONS_KEY, true, d.clip_actions),
     ] {
         let have = info.extra.get(key).map_or_else(|| before.to_string(), String::clone);
@@ -323,6 +324,12 @@ mod tests {
         let err = check_demos(&cfg, &data).unwrap_err().to_string();
         assert!(err.contains("table_in_cloud = true but demos.table_in_cloud = false"), "{err}");
         data.demos.info.extra.insert(crate::demos::TABLE_IN_CLOUD_KEY.into(), "false".into());
+        check_demos(&cfg, &data).unwrap();
+        // Files without the key observed the reference's agent_pos.
+        cfg.demos.object_in_state = true;
+        let err = check_demos(&cfg, &data).unwrap_err().to_string();
+        assert!(err.contains("object_in_state = false but demos.object_in_state = true"), "{err}");
+        data.demos.info.extra.insert(crate::demos::OBJECT_IN_STATE_KEY.into(), "true".into());
         check_demos(&cfg, &data).unwrap();
         // Files without the key hold clipped actions.
         cfg.demos.clip_actions = false;

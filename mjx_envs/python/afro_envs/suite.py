@@ -2,7 +2,8 @@
 place: the environment (built for a batch, with the task's camera), agent_pos of batched data, the action and
 agent_pos sizes, seconds per env step, the per-step success signal and the episode success rule.
 
-- MetaWorld (`tasks.TASKS`): agent_pos 9-d (hand position, right and left finger sites), action 4-d, success =
+- MetaWorld (`tasks.TASKS`): agent_pos 9-d (hand position, right and left finger sites; 12-d with
+  `object_in_state`, the first observed object's position appended), action 4-d, success =
   metrics['success']; an episode succeeds if success holds after any step (DP3/AFRO's MetaWorld rule); the
   camera is `CameraSpec()` (corner2 moved, the reference crop); experts are the scripted ones (`experts.py`);
   metrics['goal_distance'] is the distance the success thresholds (metaworld's obj_to_target), and
@@ -20,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -101,14 +102,16 @@ def episode_success(flags: jax.Array, rule: str) -> jax.Array:
 
 def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_options: dict | None = None,
           frame: str = WORLD, retaining_wall: bool = True, render_sites: bool = False,
-          table_in_cloud: bool = True) -> Suite:
+          table_in_cloud: bool = True, object_in_state: bool = False) -> Suite:
     """The task's environment for `batch` worlds with its default camera (none for points = 0), its clouds in
     `frame`. `reward_options`: AdroitEnv's training-reward keywords (door_approach_weight); success never depends
     on them. `retaining_wall`: a MetaWorld scene keeps the wall round its table top (metaworld 3.1.1's) or leaves
     it out (the reference's bundled MetaWorld); Adroit scenes have none. `render_sites`: the clouds see
     MetaWorld's visible sites, the target marker among them, as the reference's OpenGL renderer draws them.
     `table_in_cloud=False`: a MetaWorld cloud's crop starts just above the table top, which the reference's keeps
-    (`pointcloud.above_table`); physics is unchanged."""
+    (`pointcloud.above_table`); physics is unchanged. `object_in_state=True`: a MetaWorld agent_pos ends with the
+    first observed object's position (metaworld's obs[4:7]), privileged state the reference's policies never
+    see, so a policy can find the object without the cloud (a diagnostic beyond the paper)."""
     fam = family(task)
     if fam != METAWORLD and not retaining_wall:
         raise ValueError(f"task `{task}`: retaining_wall is a MetaWorld scene option; {fam} scenes have no such wall")
@@ -116,6 +119,8 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
         raise ValueError(f"task `{task}`: render_sites is a MetaWorld scene option (Adroit's clouds are its own)")
     if fam != METAWORLD and not table_in_cloud:
         raise ValueError(f"task `{task}`: table_in_cloud is a MetaWorld crop option (Adroit's crops are its own)")
+    if fam != METAWORLD and object_in_state:
+        raise ValueError(f"task `{task}`: object_in_state is a MetaWorld state option (Adroit's agent_pos is its own)")
     camera = default_camera(task, points, frame)
     if camera is not None and not table_in_cloud:
         camera = pointcloud.above_table(camera)
@@ -131,14 +136,18 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
         hand, right, left = s.body("hand"), s.site("rightEndEffector"), s.site("leftEndEffector")
 
         def agent_pos(d):  # the reference's MetaWorld state: end effector, right and left finger sites
-            return jnp.concatenate([d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]], -1)
+            parts = [d.xpos[:, hand], d.site_xpos[:, right], d.site_xpos[:, left]]
+            if object_in_state:  # the task's first observed object, as its obs[4:7] reads it (unclipped)
+                frames = _Frames(d.qpos, d.xpos, d.xquat, d.xmat, d.geom_xpos, d.geom_xmat, d.site_xpos, d.site_xmat)
+                parts.append(jax.vmap(lambda f: env.task.objects(s, f)[0][:3])(frames))
+            return jnp.concatenate(parts, -1)
 
         def positions(state):  # hand_to_object's two ends: tcp_center and the first observed object (obs[4:7])
             d = state.pipeline_state
             return (d.site_xpos[:, right] + d.site_xpos[:, left]) / 2, state.obs[:, 4:7]
 
         return Suite(task, fam, env, camera, float(env.mj_model.opt.timestep) * FRAME_SKIP, env.task.max_steps,
-                     env.action_size, 9, ANY, agent_pos, "success", "goal_distance",
+                     env.action_size, 12 if object_in_state else 9, ANY, agent_pos, "success", "goal_distance",
                      "hand_to_object", positions)
     unknown = set(reward_options) - {"door_approach_weight"}
     if unknown:
@@ -156,6 +165,20 @@ def build(task: str, batch: int, points: int = 512, impl: str = "warp", reward_o
 @dataclasses.dataclass(frozen=True)
 class _QposOnly:
     qpos: jax.Array
+
+
+class _Frames(NamedTuple):
+    """One world's joint positions and body, geom and site frames: what the tasks' `objects` read (a pytree, so it
+    vmaps over the batch, which the Warp data as a whole does not)."""
+
+    qpos: jax.Array
+    xpos: jax.Array
+    xquat: jax.Array
+    xmat: jax.Array
+    geom_xpos: jax.Array
+    geom_xmat: jax.Array
+    site_xpos: jax.Array
+    site_xmat: jax.Array
 
 
 def expert_policy(task: str, expert=None, clip_actions: bool = True) -> Callable[[jax.Array], jax.Array]:
