@@ -58,7 +58,9 @@ for ck, u in by.items():
     name = "/".join(pathlib.Path(ck).parts[-6:])  # RUN/TASK/METHOD/seedN/policy/FILE: a variant names its RUN
     a, b = u.get(first), u.get(second)
     if a and b:
-        lines.append(f"| `{name}` | {a['episodes']} | {100 * a['success_rate']:.0f} | {100 * b['success_rate']:.0f} | "
+        # PAIR=starts runs a demo set's starts on one side, so the two sides' episode counts can differ.
+        n = str(a["episodes"]) if a["episodes"] == b["episodes"] else f"{a['episodes']} / {b['episodes']}"
+        lines.append(f"| `{name}` | {n} | {100 * a['success_rate']:.0f} | {100 * b['success_rate']:.0f} | "
                      f"{100 * (b['success_rate'] - a['success_rate']):+.0f} |")
 stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))

@@ -9,7 +9,9 @@ the pipeline's clouds with and without the table top (`suite.build(table_in_clou
 
 A policy trained end to end gets this signal only through its diffusion loss; if the encoder learns it here, the
 clouds and the architecture carry the object's position and what fails is the policy's learning of it. Clouds
-are normalised per channel to [-1, 1] over the training frames (the pipeline's 'limits' normaliser).
+are normalised per channel to [-1, 1] over the training frames (the pipeline's 'limits' normaliser, which fits
+over every demo frame; here only the frames before the object moves). Plain Adam at a constant rate, not the
+policy's AdamW with warm-up and cosine decay.
 """
 
 from __future__ import annotations
