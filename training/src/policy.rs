@@ -721,25 +721,25 @@ mod tests {
 
     #[test]
     fn the_identity_names_the_demos_switches_only_where_they_are_not_the_default() {
-        let mut cfg = RunConfig::default();
-        let plain = identity_text(&cfg);
+        let plain = identity_text(&RunConfig::default());
         // Policies trained before the switches existed keep their identity, so they resume.
         for key in ["retaining_wall", "render_sites", "clip_actions", "table_in_cloud", "object_in_state"] {
             assert!(!plain.contains(key), "{key} in the default identity:\n{plain}");
         }
-        cfg.demos.clip_actions = false;
-        let raw = identity_text(&cfg);
-        assert!(raw.contains("clip_actions = false"), "{raw}");
-        assert_ne!(raw, plain, "demos of unclipped actions train another policy");
-        cfg.demos.clip_actions = true;
-        cfg.demos.table_in_cloud = false;
-        let no_table = identity_text(&cfg);
-        assert!(no_table.contains("table_in_cloud = false"), "{no_table}");
-        assert_ne!(no_table, plain, "clouds without the table train another policy");
-        cfg.demos.table_in_cloud = true;
-        cfg.demos.object_in_state = true;
-        let oracle = identity_text(&cfg);
-        assert!(oracle.contains("object_in_state = true"), "{oracle}");
-        assert_ne!(oracle, plain, "a state with the object trains another policy");
+        // Each switch away from its default is written, and trains another policy: remade demos of the other kind
+        // (unclipped actions, clouds without the table, a state with the object) have the same name and frames.
+        type Switch = fn(&mut crate::config::DemosConfig);
+        let switched: [(Switch, &str); 3] = [
+            (|d| d.clip_actions = false, "clip_actions = false"),
+            (|d| d.table_in_cloud = false, "table_in_cloud = false"),
+            (|d| d.object_in_state = true, "object_in_state = true"),
+        ];
+        for (switch, written) in switched {
+            let mut cfg = RunConfig::default();
+            switch(&mut cfg.demos);
+            let text = identity_text(&cfg);
+            assert!(text.contains(written), "{text}");
+            assert_ne!(text, plain, "{written} trains another policy");
+        }
     }
 }

@@ -309,34 +309,32 @@ mod tests {
         cfg.demos.points = afro_data::sample::POINTS;
         // The sample records neither key: made before the options, so with the wall, in the world frame.
         check_demos(&cfg, &data).unwrap();
-        cfg.demos.retaining_wall = false;
-        let err = check_demos(&cfg, &data).unwrap_err().to_string();
-        assert!(err.contains("retaining_wall = true but demos.retaining_wall = false"), "{err}");
-        data.demos.info.extra.insert(crate::demos::RETAINING_WALL_KEY.into(), "false".into());
-        check_demos(&cfg, &data).unwrap();
-        cfg.demos.render_sites = true;
-        let err = check_demos(&cfg, &data).unwrap_err().to_string();
-        assert!(err.contains("render_sites = false but demos.render_sites = true"), "{err}");
-        data.demos.info.extra.insert(crate::demos::RENDER_SITES_KEY.into(), "true".into());
-        check_demos(&cfg, &data).unwrap();
+        // A switch set away from what the file records (absent: the earlier default) is refused, naming both,
+        // until the file records it too.
+        fn refused_until_recorded(
+            cfg: &mut RunConfig,
+            data: &mut TaskDemos,
+            key: &str,
+            recorded: bool,
+            set: fn(&mut crate::config::DemosConfig),
+        ) {
+            set(&mut cfg.demos);
+            let err = check_demos(cfg, data).unwrap_err().to_string();
+            assert!(err.contains(&format!("{key} = {recorded} but demos.{key} = {}", !recorded)), "{err}");
+            data.demos.info.extra.insert(key.into(), (!recorded).to_string());
+            check_demos(cfg, data).unwrap();
+        }
+        use crate::demos::{
+            CLIP_ACTIONS_KEY, OBJECT_IN_STATE_KEY, RENDER_SITES_KEY, RETAINING_WALL_KEY, TABLE_IN_CLOUD_KEY,
+        };
+        refused_until_recorded(&mut cfg, &mut data, RETAINING_WALL_KEY, true, |d| d.retaining_wall = false);
+        refused_until_recorded(&mut cfg, &mut data, RENDER_SITES_KEY, false, |d| d.render_sites = true);
         // Files without the key kept the table in their clouds.
-        cfg.demos.table_in_cloud = false;
-        let err = check_demos(&cfg, &data).unwrap_err().to_string();
-        assert!(err.contains("table_in_cloud = true but demos.table_in_cloud = false"), "{err}");
-        data.demos.info.extra.insert(crate::demos::TABLE_IN_CLOUD_KEY.into(), "false".into());
-        check_demos(&cfg, &data).unwrap();
+        refused_until_recorded(&mut cfg, &mut data, TABLE_IN_CLOUD_KEY, true, |d| d.table_in_cloud = false);
         // Files without the key observed the reference's agent_pos.
-        cfg.demos.object_in_state = true;
-        let err = check_demos(&cfg, &data).unwrap_err().to_string();
-        assert!(err.contains("object_in_state = false but demos.object_in_state = true"), "{err}");
-        data.demos.info.extra.insert(crate::demos::OBJECT_IN_STATE_KEY.into(), "true".into());
-        check_demos(&cfg, &data).unwrap();
+        refused_until_recorded(&mut cfg, &mut data, OBJECT_IN_STATE_KEY, false, |d| d.object_in_state = true);
         // Files without the key hold clipped actions.
-        cfg.demos.clip_actions = false;
-        let err = check_demos(&cfg, &data).unwrap_err().to_string();
-        assert!(err.contains("clip_actions = true but demos.clip_actions = false"), "{err}");
-        data.demos.info.extra.insert(crate::demos::CLIP_ACTIONS_KEY.into(), "false".into());
-        check_demos(&cfg, &data).unwrap();
+        refused_until_recorded(&mut cfg, &mut data, CLIP_ACTIONS_KEY, true, |d| d.clip_actions = false);
         data.demos.info.camera.insert("frame".into(), "crop".into());
         let err = check_demos(&cfg, &data).unwrap_err().to_string();
         assert!(err.contains("`crop` frame but demos.point_frame = \"world\""), "{err}");
