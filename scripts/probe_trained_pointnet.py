@@ -17,6 +17,7 @@ policy's AdamW with warm-up and cosine decay.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import pathlib
 import sys
 
@@ -24,41 +25,41 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "mjx_envs" / "python"))
+_spec = importlib.util.spec_from_file_location("probe_object", ROOT / "scripts" / "probe_object.py")
+probe_object = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(probe_object)
 
 
-def init_pointnet(key, widths=(64, 128, 256), out=64) -> dict:
-    """torch.nn.Linear's default init (U(+-1/sqrt(fan_in)) for weight and bias), LayerNorm at (1, 0), and a
-    linear head to the two coordinates."""
-    import jax  # pylint: disable=import-outside-toplevel
+def init_pointnet(seed: int, out: int = 64) -> dict:
+    """`probe_object.random_pointnet`'s encoder (torch names and default init) and a linear head from its `out`
+    features to the two coordinates, initialised alike (U(+-1/sqrt(fan_in))), as float32 JAX arrays."""
     import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
 
-    dims = [3, *widths]
-    shapes = [(dims[i], dims[i + 1]) for i in range(len(widths))] + [(widths[-1], out), (out, 2)]
-    params = {"linear": [], "norm": []}
-    for k, (i, o) in zip(jax.random.split(key, len(shapes)), shapes):
-        kw, kb = jax.random.split(k)
-        lim = 1 / np.sqrt(i)
-        params["linear"].append((jax.random.uniform(kw, (i, o), minval=-lim, maxval=lim),
-                                 jax.random.uniform(kb, (o,), minval=-lim, maxval=lim)))
-    params["norm"] = [(jnp.ones(o), jnp.zeros(o)) for o in [*widths, out]]
-    return params
+    w = probe_object.random_pointnet(seed)
+    rng = np.random.default_rng(seed + 1)
+    k = 1 / np.sqrt(out)
+    w["head.weight"], w["head.bias"] = rng.uniform(-k, k, (2, out)), rng.uniform(-k, k, 2)
+    return {name: jnp.asarray(v, jnp.float32) for name, v in w.items()}
 
 
-def forward(params: dict, clouds):
-    """Clouds [B, P, 3] -> predicted coordinates [B, 2]: per point Linear-LN-ReLU x3, max-pool, Linear, LN, head."""
+def forward(w: dict, clouds):
+    """Clouds [B, P, 3] -> predicted coordinates [B, 2]: `probe_object.pointnet`'s layers (per point
+    Linear-LN-ReLU x3, max-pool, Linear, LN; torch's W [out, in]) in JAX, so they can be trained, then the head."""
     import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
 
-    def ln(x, g, b):
+    def ln(x, name):
         mu = x.mean(-1, keepdims=True)
-        return (x - mu) / jnp.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + 1e-5) * g + b
+        x = (x - mu) / jnp.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + 1e-5)
+        return x * w[f"{name}.weight"] + w[f"{name}.bias"]
+
+    def linear(x, name):
+        return x @ w[f"{name}.weight"].T + w[f"{name}.bias"]
 
     h = clouds
-    for (w, b), (g, beta) in zip(params["linear"][:-2], params["norm"][:-1]):
-        h = jnp.maximum(ln(h @ w + b, g, beta), 0.0)
-    w, b = params["linear"][-2]
-    feat = ln(h.max(axis=1) @ w + b, *params["norm"][-1])
-    w, b = params["linear"][-1]
-    return feat @ w + b
+    for lin, norm in ((0, 1), (3, 4), (6, 7)):
+        h = jnp.maximum(ln(linear(h, f"mlp.{lin}"), f"mlp.{norm}"), 0.0)
+    feat = ln(linear(h.max(axis=1), "final_projection.0"), "final_projection.1")
+    return linear(feat, "head")
 
 
 def r2(pred: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -88,7 +89,7 @@ def train_and_score(train_x, train_y, test_x, test_y, steps: int, batch: int, lr
     tx, vx = jnp.asarray(norm(train_x)), jnp.asarray(norm(test_x))
     mu, sd = train_y.mean(0), train_y.std(0) + 1e-8
     ty = jnp.asarray((train_y - mu) / sd, jnp.float32)
-    params = init_pointnet(jax.random.key(seed))
+    params = init_pointnet(seed)
     opt = optax.adam(lr)
     state = opt.init(params)
 
