@@ -249,8 +249,8 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
     """The reference renders depth with MuJoCo's OpenGL renderer; ours comes from MJX-Warp's ray tracer. On the
     same state (world 0) the two agree at nearly every pixel, and both see the translucent geoms: the pen (alpha
     0.6) and its goal (alpha 0.3), which an OpenGL pass with depth writes off for transparency would have left
-    out. MuJoCo's renderer runs headless through EGL (MUJOCO_GL=egl; Mesa's software driver on a CPU machine) in
-    a subprocess, since the GL backend is chosen when mujoco is imported; without EGL the test is skipped."""
+    out. MuJoCo's renderer runs headless through EGL, or else OSMesa (Mesa's software drivers on a CPU machine), in
+    a subprocess, since the GL backend is chosen when mujoco is imported; without either the test is skipped."""
     import os
     import subprocess
 
@@ -260,11 +260,15 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
              mocap_quat=np.asarray(p.mocap_quat[0]))
     script, out = tmp_path / "gl_depth.py", tmp_path / "gl.npy"
     script.write_text(_GL_DEPTH)
-    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-    run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]), task,
-                          str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True, text=True, timeout=300)
-    if not out.exists():
-        pytest.skip(f"no OpenGL context through EGL here: {run.stderr.strip().splitlines()[-1:]}")
+    for backend in ("egl", "osmesa"):
+        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+        run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]), task,
+                              str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True, text=True,
+                             timeout=300)
+        if out.exists():
+            break
+    else:
+        pytest.skip(f"no OpenGL context through EGL or OSMesa here: {run.stderr.strip().splitlines()[-1:]}")
     cam = c.camera
     gl = np.load(out).astype(np.float64).reshape(-1)
     ours = depth[0].astype(np.float64)
