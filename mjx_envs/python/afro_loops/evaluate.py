@@ -49,7 +49,7 @@ import numpy as np
 from brax.envs.wrappers.training import VmapWrapper
 
 from afro_envs import suite
-from afro_envs.pointcloud import WORLD, PointCloudRenderer
+from afro_envs.pointcloud import PointCloudRenderer
 
 from . import sharding
 from .rollout import episode_keys_at
@@ -133,17 +133,13 @@ class PolicyEvaluator:
     def __init__(self, task: str, batch: int, points: int = 512, obs_steps: int = 2, horizon: int = 16,
                  action_steps: int = 8, impl: str = "warp", max_steps: int | None = None, record: bool = False,
                  mesh=None, agent_pos_dim: int | None = None, action_dim: int | None = None,
-                 success_steps: str = SUCCESS_ANY, frame: str = WORLD, retaining_wall: bool = True,
-                 render_sites: bool = False, table_in_cloud: bool = True,
-                 object_in_state: bool = False):
+                 success_steps: str = SUCCESS_ANY, **scene):
         """`agent_pos_dim` / `action_dim`: the policy's sizes, checked against the task's (None: not checked).
         `success_steps`: which steps' success signal counts under the any-step rule (MetaWorld): every step
         ("any"), or the last `obs_steps` of each executed chunk ("chunk_tail", the steps the reference's
-        multi-step wrapper reports, so a success that comes and goes inside a chunk is missed). `frame`: the
-        point clouds' frame, the one the policy was trained in ("world" or "crop"). `retaining_wall`: the
-        MetaWorld scene the demos were made in (with the table's retaining wall, metaworld's, or without it);
-        `render_sites`: whether its clouds see metaworld's sites; `table_in_cloud`: whether they keep the table top;
-        `object_in_state`: whether agent_pos ends with the object's position (see `suite.build`)."""
+        multi-step wrapper reports, so a success that comes and goes inside a chunk is missed). `scene`:
+        `suite.build`'s keyword options, passed on as they are, set as the policy's demos were made: the clouds'
+        `frame` ("world" or "crop"), `retaining_wall`, `render_sites`, `table_in_cloud` and `object_in_state`."""
         if batch < 1 or obs_steps < 1 or action_steps < 1:
             raise ValueError("batch, obs_steps and action_steps must be positive")
         if success_steps not in (SUCCESS_ANY, SUCCESS_CHUNK_TAIL):
@@ -155,9 +151,7 @@ class PolicyEvaluator:
         sharding.check_render(mesh, points)
         self.mesh = mesh
         fam = suite.family(task)  # an unknown task fails here, before the env build
-        self.suite = suite.build(task, self.local, points, impl, frame=frame, retaining_wall=retaining_wall,
-                                  render_sites=render_sites, table_in_cloud=table_in_cloud,
-                                  object_in_state=object_in_state)
+        self.suite = suite.build(task, self.local, points, impl, **scene)
         self.env, self.camera = self.suite.env, self.suite.camera
         self.agent_pos_dim, self.action_dim = self.suite.agent_pos_dim, self.suite.action_dim
         for what, want, have in (("agent_pos", agent_pos_dim, self.agent_pos_dim),

@@ -16,7 +16,7 @@ import numpy as np
 from brax.envs.wrappers.training import VmapWrapper
 
 from afro_envs import suite
-from afro_envs.pointcloud import WORLD, PointCloudRenderer
+from afro_envs.pointcloud import PointCloudRenderer
 
 from . import sharding
 
@@ -35,22 +35,18 @@ class ExpertCollector:
     """Rolls out the task's expert on `batch` environments for the task's episode cap (split over the data axis
     of `mesh` when given). `expert`: None for MetaWorld (its scripted expert); for Adroit a jittable callable
     obs [obs_size] -> action [nu] in [-1, 1], or a path for `afro_envs.trained_expert.load_expert` (see
-    `suite.expert_policy`). `retaining_wall`, `render_sites`, `table_in_cloud`, `object_in_state`: see
-    `suite.build`. `clip_actions=False` records the scripted expert's actions before the env's clip to [-1, 1]
-    (the env steps the same either way)."""
+    `suite.expert_policy`). `scene`: `suite.build`'s keyword options (frame, retaining_wall, render_sites,
+    table_in_cloud, object_in_state), passed on as they are. `clip_actions=False` records the scripted expert's
+    actions before the env's clip to [-1, 1] (the env steps the same either way)."""
 
     def __init__(self, task: str, batch: int, points: int = 512, impl: str = "warp", steps: int | None = None,
-                 mesh=None, expert=None, frame: str = WORLD, retaining_wall: bool = True,
-                 render_sites: bool = False, clip_actions: bool = True, table_in_cloud: bool = True,
-                 object_in_state: bool = False):
+                 mesh=None, expert=None, clip_actions: bool = True, **scene):
         # Before the (slow) env build: a missing expert fails fast.
         policy = suite.expert_policy(task, expert, clip_actions)
         local = sharding.local_batch(batch, mesh)
         sharding.check_render(mesh, points)
         # Each device steps its own `local` worlds (MJX-Warp sizes the contact pool for them).
-        self.suite = suite.build(task, local, points, impl, frame=frame, retaining_wall=retaining_wall,
-                                  render_sites=render_sites, table_in_cloud=table_in_cloud,
-                                  object_in_state=object_in_state)
+        self.suite = suite.build(task, local, points, impl, **scene)
         self.env, self.camera = self.suite.env, self.suite.camera
         self.batch, self.mesh = batch, mesh
         self.steps = steps or self.suite.max_steps
