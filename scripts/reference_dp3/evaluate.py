@@ -37,6 +37,13 @@ def slope(start, reached):
     return float((x * (reached - reached.mean())).sum() / (x * x).sum())
 
 
+def scene_option(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--scene {text!r}: expected KEY=VALUE")
+    return key, {"true": True, "false": False}.get(value.lower(), value)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkpoints", nargs="+", type=pathlib.Path)
@@ -45,11 +52,14 @@ def main():
     ap.add_argument("--batch", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1_000_000, help="the evaluation seed (configs/laptop.toml's)")
     ap.add_argument("--max-steps", type=int, default=150)
+    ap.add_argument("--scene", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scene option of the demos the policy was trained on (suite.build's: frame=crop, "
+                         "retaining_wall=false, render_sites=true, table_in_cloud=false, object_in_state=true)")
     a = ap.parse_args()
     torch.set_num_threads(2)
-    torch.manual_seed(0)
+    scene = dict(scene_option(kv) for kv in a.scene)
     ev = PolicyEvaluator(a.task, a.batch, points=512, obs_steps=2, horizon=16, action_steps=8,
-                         max_steps=a.max_steps)
+                         max_steps=a.max_steps, **scene)
     policy = None
     pooled = {k: [] for k in ("success", "object_start", "hand_at_closest", "hand_to_object_closest")}
 
@@ -71,6 +81,7 @@ def main():
                 "never_reached": float((out["hand_to_object_closest"][failed] > 0.05).mean()) if failed.any() else 0.0}
 
     for ck in a.checkpoints:
+        torch.manual_seed(0)  # each checkpoint's sampling noise is its own, whatever was evaluated before it
         saved = torch.load(ck, map_location="cpu")
         policy = reference.build(reference.dims(saved.get("down_dims", "64,128,256")),
                                  state_dim=ev.agent_pos_dim, action_dim=ev.action_dim).eval()

@@ -39,7 +39,10 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     # Every episode trains, as ours do (the reference holds out 2 %).
     ds = MetaworldDataset(a.zarr, horizon=16, pad_before=1, pad_after=7, seed=42, val_ratio=0.0)
-    policy = reference.build(reference.dims(a.down_dims))
+    # The sizes of the demos' own arrays (agent_pos is 12 wide with demos.object_in_state, Adroit's others).
+    points, state_dim, action_dim = (ds.replay_buffer["point_cloud"].shape[1], ds.replay_buffer["state"].shape[1],
+                                     ds.replay_buffer["action"].shape[1])
+    policy = reference.build(reference.dims(a.down_dims), points=points, state_dim=state_dim, action_dim=action_dim)
     policy.set_normalizer(ds.get_normalizer())
     loader = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=True, num_workers=0)
     opt = torch.optim.AdamW(policy.parameters(), lr=a.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
@@ -57,7 +60,8 @@ def main():
             losses.append(loss.item())
         print(f"epoch {epoch} loss {np.mean(losses):.4f} {time.time() - t0:.0f} s", flush=True)
         if epoch % a.save_every == 0:
-            torch.save({"state_dict": policy.state_dict(), "epoch": epoch, "down_dims": a.down_dims},
+            torch.save({"state_dict": policy.state_dict(), "epoch": epoch, "down_dims": a.down_dims,
+                        "points": points},
                        a.out / f"epoch{epoch}.pt")
 
 

@@ -238,7 +238,11 @@ m = adroit_env.load_model(adroit_env.get(task), cam)
 d = mujoco.MjData(m)
 d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = state["qpos"], state["mocap_pos"], state["mocap_quat"]
 mujoco.mj_forward(m, d)
-r = mujoco.Renderer(m, cam.height, cam.width)
+try:
+    r = mujoco.Renderer(m, cam.height, cam.width)
+except Exception as e:  # no OpenGL context with this backend: the caller tries the next one or skips
+    print(f"no OpenGL context: {e}", file=sys.stderr)
+    sys.exit(77)
 r.enable_depth_rendering()
 r.update_scene(d, camera=cam.name)
 np.save(sys.argv[4], r.render())
@@ -250,7 +254,8 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
     same state (world 0) the two agree at nearly every pixel, and both see the translucent geoms: the pen (alpha
     0.6) and its goal (alpha 0.3), which an OpenGL pass with depth writes off for transparency would have left
     out. MuJoCo's renderer runs headless through EGL, or else OSMesa (Mesa's software drivers on a CPU machine), in
-    a subprocess, since the GL backend is chosen when mujoco is imported; without either the test is skipped."""
+    a subprocess, since the GL backend is chosen when mujoco is imported; without either the test is skipped
+    (failed under AFRO_REQUIRE_GL, which CI sets once OSMesa is installed)."""
     import os
     import subprocess
 
@@ -260,15 +265,25 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
              mocap_quat=np.asarray(p.mocap_quat[0]))
     script, out = tmp_path / "gl_depth.py", tmp_path / "gl.npy"
     script.write_text(_GL_DEPTH)
+    reasons = []
     for backend in ("egl", "osmesa"):
         env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-        run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]), task,
-                              str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True, text=True,
-                             timeout=300)
-        if out.exists():
+        try:
+            run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]),
+                                  task, str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True,
+                                 text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            reasons.append(f"{backend}: timed out")
+            continue
+        if run.returncode == 0:
             break
+        assert run.returncode == 77, f"the OpenGL depth script failed under {backend}: {run.stderr}"
+        reasons.append(f"{backend}: {(run.stderr.strip().splitlines() or ['(no output)'])[-1]}")
     else:
-        pytest.skip(f"no OpenGL context through EGL or OSMesa here: {run.stderr.strip().splitlines()[-1:]}")
+        message = "no OpenGL context here: " + "; ".join(reasons)
+        if os.environ.get("AFRO_REQUIRE_GL"):
+            pytest.fail(message)
+        pytest.skip(message)
     cam = c.camera
     gl = np.load(out).astype(np.float64).reshape(-1)
     ours = depth[0].astype(np.float64)

@@ -210,7 +210,11 @@ import numpy as np, mujoco
 m = mujoco.MjModel.from_binary_path(sys.argv[1])
 states = np.load(sys.argv[2])
 d = mujoco.MjData(m)
-r = mujoco.Renderer(m, int(sys.argv[4]), int(sys.argv[5]))
+try:
+    r = mujoco.Renderer(m, int(sys.argv[4]), int(sys.argv[5]))
+except Exception as e:  # no OpenGL context with this backend: the caller tries the next one or skips
+    print(f"no OpenGL context: {e}", file=sys.stderr)
+    sys.exit(77)
 r.enable_depth_rendering()
 out = []
 for i in range(states["qpos"].shape[0]):
@@ -224,7 +228,9 @@ np.save(sys.argv[3], np.stack(out))
 
 def _opengl_depth(m, data, cam, cam_id, tmp_path):
     """MuJoCo's OpenGL depth of each world of `data` (a subprocess: the GL backend is chosen when mujoco is
-    imported), through EGL or else OSMesa (Mesa's software drivers on a CPU machine); None without either."""
+    imported), through EGL or else OSMesa (Mesa's software drivers on a CPU machine). Skips the test when
+    neither gives a context, unless AFRO_REQUIRE_GL is set (CI sets it once OSMesa is installed); any other
+    failure of the subprocess fails the test with its error."""
     import os
     import subprocess
 
@@ -233,21 +239,32 @@ def _opengl_depth(m, data, cam, cam_id, tmp_path):
              mocap_quat=np.asarray(data.mocap_quat))
     (tmp_path / "gl_depth.py").write_text(_GL_DEPTH)
     out = tmp_path / "gl.npy"
+    reasons = []
     for backend in ("egl", "osmesa"):
         env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-        subprocess.run([sys.executable, str(tmp_path / "gl_depth.py"), str(tmp_path / "scene.mjb"),
-                        str(tmp_path / "states.npz"), str(out), str(cam.height), str(cam.width), str(cam_id)],
-                       env=env, capture_output=True, text=True, timeout=300)
-        if out.exists():
+        try:
+            run = subprocess.run([sys.executable, str(tmp_path / "gl_depth.py"), str(tmp_path / "scene.mjb"),
+                                  str(tmp_path / "states.npz"), str(out), str(cam.height), str(cam.width),
+                                  str(cam_id)], env=env, capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            reasons.append(f"{backend}: timed out")
+            continue
+        if run.returncode == 0:
             return np.load(out).reshape(len(data.qpos), -1).astype(np.float64)
-    return None
+        last = (run.stderr.strip().splitlines() or ["(no output)"])[-1]
+        assert run.returncode == 77, f"the OpenGL depth script failed under {backend}: {run.stderr}"
+        reasons.append(f"{backend}: {last}")
+    message = "no OpenGL context here: " + "; ".join(reasons)
+    if os.environ.get("AFRO_REQUIRE_GL"):
+        pytest.fail(message)
+    pytest.skip(message)
 
 
 def test_depth_matches_mujocos_opengl_renderer_object_pixels_included(push_env, tmp_path):
     """The reference renders its clouds' depth with MuJoCo's OpenGL renderer (corner2 at 128 x 128); ours comes
     from MJX-Warp's ray tracer. On two push starts whose pucks lie apart, the two agree at nearly every pixel, and
-    the pixels where the two starts differ (the puck, about 35 of 16,384) are the same in both renderers: our
-    clouds hold the object as the reference's do. Skipped without an OpenGL context (EGL or OSMesa)."""
+    the pixels where the two starts differ (the two pucks, about 70 of 16,384) are the same in both renderers:
+    our renderer shows the object as the reference's does. Skipped without an OpenGL context (EGL or OSMesa)."""
     from brax.envs.wrappers.training import VmapWrapper
 
     env = push_env
@@ -257,8 +274,6 @@ def test_depth_matches_mujocos_opengl_renderer_object_pixels_included(push_env, 
     r = pointcloud.PointCloudRenderer(env.mj_model, env.mjx_model, 2, pointcloud.CameraSpec())
     ours = np.asarray(jax.jit(r.depth)(state.pipeline_state)[0], np.float64)
     gl = _opengl_depth(env.mj_model, state.pipeline_state, r.cam, r.cam_id, tmp_path)
-    if gl is None:
-        pytest.skip("no OpenGL context here (neither EGL nor OSMesa)")
     hit = ours > 0
     err = np.abs(gl - ours)[hit]
     # Measured (sweep and push, Mesa's OSMesa): median 0, 0.03 % of the hit pixels off by more than 1 cm.
