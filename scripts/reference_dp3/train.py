@@ -32,6 +32,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--down-dims", default="64,128,256")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--oversample-first", default=None, metavar="STEPS:FACTOR",
+                    help="draw the windows that start in an episode's first STEPS steps FACTOR times as often "
+                         "(with replacement; beyond the reference, a probe of where its signal is)")
     a = ap.parse_args()
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
@@ -44,7 +47,17 @@ def main():
                                      ds.replay_buffer["action"].shape[1])
     policy = reference.build(reference.dims(a.down_dims), points=points, state_dim=state_dim, action_dim=action_dim)
     policy.set_normalizer(ds.get_normalizer())
-    loader = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=True, num_workers=0)
+    sampler = None
+    if a.oversample_first:
+        steps, factor = (float(x) for x in a.oversample_first.split(":"))
+        rows = ds.sampler.indices  # buffer start, buffer end, sample start, sample end
+        ends = ds.replay_buffer.episode_ends[:]
+        start = np.concatenate([[0], ends[:-1]])[np.searchsorted(ends, rows[:, 0], side="right")]
+        weights = np.where(rows[:, 0] - start - rows[:, 2] < steps, factor, 1.0)
+        sampler = torch.utils.data.WeightedRandomSampler(torch.as_tensor(weights), len(ds), replacement=True)
+        print(f"oversampling {int((weights > 1).sum())} windows {factor:g}x", flush=True)
+    loader = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=sampler is None, sampler=sampler,
+                                         num_workers=0)
     opt = torch.optim.AdamW(policy.parameters(), lr=a.lr, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-6)
     sched = get_cosine_schedule_with_warmup(opt, a.warmup, len(loader) * a.epochs)
     print(f"{len(ds)} windows, {len(loader)} batches an epoch", flush=True)
