@@ -18,6 +18,7 @@ import sys
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1] / "mjx_envs" / "python"))
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))  # expert_aim's slopes
 if os.environ.get("TORCH_SITE"):
     sys.path.append(os.environ["TORCH_SITE"])  # after ours: our numpy, jax and mujoco win
 os.environ.setdefault("USE_FLAX", "0")  # diffusers 0.11.1's Flax schedulers do not import under our jax
@@ -29,12 +30,7 @@ import torch  # noqa: E402
 
 import reference  # noqa: E402
 from afro_loops.evaluate import PolicyEvaluator  # noqa: E402
-
-
-def slope(start, reached):
-    """Least-squares slope of where the gripper got on where the object started (report/src/failures.rs)."""
-    x = start - start.mean()
-    return float((x * (reached - reached.mean())).sum() / (x * x).sum())
+from expert_aim import slopes  # noqa: E402  (the report's "Gripper follows the object")
 
 
 def scene_option(text: str) -> tuple[str, object]:
@@ -74,10 +70,11 @@ def main():
         return {"action": jax.pure_callback(torch_act, shape, obs["point_cloud"], obs["agent_pos"])}
 
     def summary(out):
-        ok, start, reached = out["success"], out["object_start"], out["hand_at_closest"]
+        ok = out["success"]
         failed = ~ok
+        slope_x, slope_y = slopes(out["hand_at_closest"], out["object_start"])
         return {"success": float(ok.mean()), "successes": int(ok.sum()), "episodes": int(ok.size),
-                "slope_x": slope(start[:, 0], reached[:, 0]), "slope_y": slope(start[:, 1], reached[:, 1]),
+                "slope_x": slope_x, "slope_y": slope_y,
                 "never_reached": float((out["hand_to_object_closest"][failed] > 0.05).mean()) if failed.any() else 0.0}
 
     for ck in a.checkpoints:

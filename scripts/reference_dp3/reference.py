@@ -21,6 +21,7 @@ _p3d.ops = types.ModuleType("pytorch3d.ops")
 sys.modules.setdefault("pytorch3d", _p3d)
 sys.modules.setdefault("pytorch3d.ops", _p3d.ops)
 
+import numpy as np  # noqa: E402
 from diffusers.schedulers.scheduling_ddim import DDIMScheduler  # noqa: E402
 from diffusion_policy_3d.policy.dp3 import DP3  # noqa: E402
 
@@ -62,3 +63,19 @@ def build(down_dims=(64, 128, 256), points=512, state_dim=9, action_dim=4):
 
 def dims(text: str) -> tuple[int, ...]:
     return tuple(int(x) for x in text.split(","))
+
+
+def build_for(ds, down_dims=(64, 128, 256)):
+    """`build` sized by a MetaworldDataset's own arrays (agent_pos is 12 wide with demos.object_in_state)."""
+    rb = ds.replay_buffer
+    return build(down_dims, points=rb["point_cloud"].shape[1], state_dim=rb["state"].shape[1],
+                 action_dim=rb["action"].shape[1])
+
+
+def window_first_steps(ds) -> np.ndarray:
+    """The step of its episode at which each of a MetaworldDataset's windows starts (-1: padded before it). The
+    sampler's rows are buffer start, buffer end, sample start, sample end; padding shows as sample start > 0."""
+    rows = ds.sampler.indices
+    ends = ds.replay_buffer.episode_ends[:]
+    episode_start = np.concatenate([[0], ends[:-1]])[np.searchsorted(ends, rows[:, 0], side="right")]
+    return rows[:, 0] - episode_start - rows[:, 2]

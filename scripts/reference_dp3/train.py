@@ -42,18 +42,12 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     # Every episode trains, as ours do (the reference holds out 2 %).
     ds = MetaworldDataset(a.zarr, horizon=16, pad_before=1, pad_after=7, seed=42, val_ratio=0.0)
-    # The sizes of the demos' own arrays (agent_pos is 12 wide with demos.object_in_state, Adroit's others).
-    points, state_dim, action_dim = (ds.replay_buffer["point_cloud"].shape[1], ds.replay_buffer["state"].shape[1],
-                                     ds.replay_buffer["action"].shape[1])
-    policy = reference.build(reference.dims(a.down_dims), points=points, state_dim=state_dim, action_dim=action_dim)
+    policy = reference.build_for(ds, reference.dims(a.down_dims))
     policy.set_normalizer(ds.get_normalizer())
     sampler = None
     if a.oversample_first:
         steps, factor = (float(x) for x in a.oversample_first.split(":"))
-        rows = ds.sampler.indices  # buffer start, buffer end, sample start, sample end
-        ends = ds.replay_buffer.episode_ends[:]
-        start = np.concatenate([[0], ends[:-1]])[np.searchsorted(ends, rows[:, 0], side="right")]
-        weights = np.where(rows[:, 0] - start - rows[:, 2] < steps, factor, 1.0)
+        weights = np.where(reference.window_first_steps(ds) < steps, factor, 1.0)
         sampler = torch.utils.data.WeightedRandomSampler(torch.as_tensor(weights), len(ds), replacement=True)
         print(f"oversampling {int((weights > 1).sum())} windows {factor:g}x", flush=True)
     loader = torch.utils.data.DataLoader(ds, batch_size=a.batch, shuffle=sampler is None, sampler=sampler,
@@ -73,8 +67,7 @@ def main():
             losses.append(loss.item())
         print(f"epoch {epoch} loss {np.mean(losses):.4f} {time.time() - t0:.0f} s", flush=True)
         if epoch % a.save_every == 0:
-            torch.save({"state_dict": policy.state_dict(), "epoch": epoch, "down_dims": a.down_dims,
-                        "points": points},
+            torch.save({"state_dict": policy.state_dict(), "epoch": epoch, "down_dims": a.down_dims},
                        a.out / f"epoch{epoch}.pt")
 
 

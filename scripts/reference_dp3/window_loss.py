@@ -30,17 +30,10 @@ def main():
     torch.set_num_threads(2)
     torch.manual_seed(0)
     ds = MetaworldDataset(a.zarr, horizon=16, pad_before=1, pad_after=7, seed=42, val_ratio=0.0)
-    rb = ds.replay_buffer
     saved = torch.load(a.checkpoint, map_location="cpu")
-    policy = reference.build(reference.dims(saved.get("down_dims", "64,128,256")), points=rb["point_cloud"].shape[1],
-                             state_dim=rb["state"].shape[1], action_dim=rb["action"].shape[1]).eval()
+    policy = reference.build_for(ds, reference.dims(saved.get("down_dims", "64,128,256"))).eval()
     policy.load_state_dict(saved["state_dict"])
-    # The sampler's rows: buffer start, buffer end, sample start, sample end; a window starting before its
-    # episode (padding) has sample start > 0.
-    rows = ds.sampler.indices
-    ends = rb.episode_ends[:]
-    episode_start = np.concatenate([[0], ends[:-1]])[np.searchsorted(ends, rows[:, 0], side="right")]
-    first_step = rows[:, 0] - episode_start - rows[:, 2]
+    first_step = reference.window_first_steps(ds)
     loss = np.zeros(len(ds))
     with torch.no_grad():
         for _ in range(a.draws):

@@ -186,3 +186,52 @@ def conv_transpose1d_ref(x, w, bias, stride, padding, output_padding):
             y[:, :, i * stride + j] += x[:, :, i] @ w[:, :, j]
     y = y[:, :, padding:full - padding]
     return y + bias[None, :, None]
+
+
+# ----------------------------------------------------------------------------------------------------
+# MuJoCo's OpenGL renderer in a subprocess (the GL backend is chosen when mujoco is imported)
+# ----------------------------------------------------------------------------------------------------
+
+# Prepended to each script: `opengl_renderer` exits 77 when this backend gives no OpenGL context, so the caller
+# can tell "no context here" from a failure of the script itself.
+OPENGL_PRELUDE = '''
+import sys
+import mujoco
+
+
+def opengl_renderer(m, height, width):
+    try:
+        return mujoco.Renderer(m, height, width)
+    except Exception as e:
+        print(f"no OpenGL context: {e}", file=sys.stderr)
+        sys.exit(77)
+'''
+
+
+def run_opengl_script(body: str, args: list[str], tmp_path) -> None:
+    """Runs OPENGL_PRELUDE + `body` with `args` through EGL, or else OSMesa (Mesa's software drivers on a CPU
+    machine), until one gives a context. Skips the calling test when neither does, unless AFRO_REQUIRE_GL is set
+    (CI sets it once OSMesa is installed); any other failure of the script fails the test with its error."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "opengl_script.py"
+    script.write_text(OPENGL_PRELUDE + body)
+    reasons = []
+    for backend in ("egl", "osmesa"):
+        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
+        try:
+            run = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True, text=True,
+                                 timeout=300)
+        except subprocess.TimeoutExpired:
+            reasons.append(f"{backend}: timed out")
+            continue
+        if run.returncode == 0:
+            return
+        assert run.returncode == 77, f"the OpenGL script failed under {backend}: {run.stderr}"
+        reasons.append(f"{backend}: {(run.stderr.strip().splitlines() or ['(no output)'])[-1]}")
+    message = "no OpenGL context here: " + "; ".join(reasons)
+    if os.environ.get("AFRO_REQUIRE_GL"):
+        pytest.fail(message)
+    pytest.skip(message)

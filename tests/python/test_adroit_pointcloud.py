@@ -36,6 +36,7 @@ from brax.envs.wrappers.training import VmapWrapper  # noqa: E402
 from afro_envs import adroit_env, pointcloud, suite  # noqa: E402
 from afro_loops.evaluate import PolicyEvaluator  # noqa: E402
 from afro_loops.rollout import ExpertCollector, episode_keys  # noqa: E402
+from conftest import run_opengl_script  # noqa: E402
 
 BATCH, STEPS, SEED = 2, 3, 0
 NU = {"adroit-door": 28, "adroit-pen": 24}
@@ -228,8 +229,7 @@ def test_depth_matches_c_mujoco_rays(collected):
 
 
 _GL_DEPTH = """
-import sys
-import numpy as np, mujoco
+import numpy as np
 sys.path.insert(0, sys.argv[1])
 from afro_envs import adroit_env
 task, state = sys.argv[2], np.load(sys.argv[3])
@@ -238,11 +238,7 @@ m = adroit_env.load_model(adroit_env.get(task), cam)
 d = mujoco.MjData(m)
 d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = state["qpos"], state["mocap_pos"], state["mocap_quat"]
 mujoco.mj_forward(m, d)
-try:
-    r = mujoco.Renderer(m, cam.height, cam.width)
-except Exception as e:  # no OpenGL context with this backend: the caller tries the next one or skips
-    print(f"no OpenGL context: {e}", file=sys.stderr)
-    sys.exit(77)
+r = opengl_renderer(m, cam.height, cam.width)
 r.enable_depth_rendering()
 r.update_scene(d, camera=cam.name)
 np.save(sys.argv[4], r.render())
@@ -255,35 +251,14 @@ def test_depth_matches_mujocos_opengl_renderer(collected, tmp_path):
     0.6) and its goal (alpha 0.3), which an OpenGL pass with depth writes off for transparency would have left
     out. MuJoCo's renderer runs headless through EGL, or else OSMesa (Mesa's software drivers on a CPU machine), in
     a subprocess, since the GL backend is chosen when mujoco is imported; without either the test is skipped
-    (failed under AFRO_REQUIRE_GL, which CI sets once OSMesa is installed)."""
-    import os
-    import subprocess
-
+    (failed under AFRO_REQUIRE_GL, which CI sets once OSMesa is installed; conftest.run_opengl_script)."""
     task, c, _, state, depth, _ = collected
     p = state.pipeline_state
     np.savez(tmp_path / "state.npz", qpos=np.asarray(p.qpos[0]), mocap_pos=np.asarray(p.mocap_pos[0]),
              mocap_quat=np.asarray(p.mocap_quat[0]))
-    script, out = tmp_path / "gl_depth.py", tmp_path / "gl.npy"
-    script.write_text(_GL_DEPTH)
-    reasons = []
-    for backend in ("egl", "osmesa"):
-        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-        try:
-            run = subprocess.run([sys.executable, str(script), str(pathlib.Path(adroit_env.__file__).parents[1]),
-                                  task, str(tmp_path / "state.npz"), str(out)], env=env, capture_output=True,
-                                 text=True, timeout=300)
-        except subprocess.TimeoutExpired:
-            reasons.append(f"{backend}: timed out")
-            continue
-        if run.returncode == 0:
-            break
-        assert run.returncode == 77, f"the OpenGL depth script failed under {backend}: {run.stderr}"
-        reasons.append(f"{backend}: {(run.stderr.strip().splitlines() or ['(no output)'])[-1]}")
-    else:
-        message = "no OpenGL context here: " + "; ".join(reasons)
-        if os.environ.get("AFRO_REQUIRE_GL"):
-            pytest.fail(message)
-        pytest.skip(message)
+    out = tmp_path / "gl.npy"
+    run_opengl_script(_GL_DEPTH, [str(pathlib.Path(adroit_env.__file__).parents[1]), task,
+                                  str(tmp_path / "state.npz"), str(out)], tmp_path)
     cam = c.camera
     gl = np.load(out).astype(np.float64).reshape(-1)
     ours = depth[0].astype(np.float64)

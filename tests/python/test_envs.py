@@ -28,6 +28,7 @@ import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 from afro_envs import pointcloud, suite, tasks  # noqa: E402
+from conftest import run_opengl_script  # noqa: E402
 from afro_envs.metaworld_env import MetaWorldEnv, rotmat_to_quat_xyzw  # noqa: E402
 
 BOX_HALF = (0.10, 0.05, 0.04)
@@ -205,16 +206,11 @@ def test_clouds_without_the_table_keep_the_object_and_drop_the_table_top():
 
 
 _GL_DEPTH = """
-import sys
-import numpy as np, mujoco
+import numpy as np
 m = mujoco.MjModel.from_binary_path(sys.argv[1])
 states = np.load(sys.argv[2])
 d = mujoco.MjData(m)
-try:
-    r = mujoco.Renderer(m, int(sys.argv[4]), int(sys.argv[5]))
-except Exception as e:  # no OpenGL context with this backend: the caller tries the next one or skips
-    print(f"no OpenGL context: {e}", file=sys.stderr)
-    sys.exit(77)
+r = opengl_renderer(m, int(sys.argv[4]), int(sys.argv[5]))
 r.enable_depth_rendering()
 out = []
 for i in range(states["qpos"].shape[0]):
@@ -227,37 +223,15 @@ np.save(sys.argv[3], np.stack(out))
 
 
 def _opengl_depth(m, data, cam, cam_id, tmp_path):
-    """MuJoCo's OpenGL depth of each world of `data` (a subprocess: the GL backend is chosen when mujoco is
-    imported), through EGL or else OSMesa (Mesa's software drivers on a CPU machine). Skips the test when
-    neither gives a context, unless AFRO_REQUIRE_GL is set (CI sets it once OSMesa is installed); any other
-    failure of the subprocess fails the test with its error."""
-    import os
-    import subprocess
-
+    """MuJoCo's OpenGL depth of each world of `data` (conftest.run_opengl_script: EGL or else OSMesa; the test
+    is skipped without either unless AFRO_REQUIRE_GL is set)."""
     mujoco.mj_saveModel(m, str(tmp_path / "scene.mjb"), None)
     np.savez(tmp_path / "states.npz", qpos=np.asarray(data.qpos), mocap_pos=np.asarray(data.mocap_pos),
              mocap_quat=np.asarray(data.mocap_quat))
-    (tmp_path / "gl_depth.py").write_text(_GL_DEPTH)
     out = tmp_path / "gl.npy"
-    reasons = []
-    for backend in ("egl", "osmesa"):
-        env = {**os.environ, "MUJOCO_GL": backend, "PYOPENGL_PLATFORM": backend}
-        try:
-            run = subprocess.run([sys.executable, str(tmp_path / "gl_depth.py"), str(tmp_path / "scene.mjb"),
-                                  str(tmp_path / "states.npz"), str(out), str(cam.height), str(cam.width),
-                                  str(cam_id)], env=env, capture_output=True, text=True, timeout=300)
-        except subprocess.TimeoutExpired:
-            reasons.append(f"{backend}: timed out")
-            continue
-        if run.returncode == 0:
-            return np.load(out).reshape(len(data.qpos), -1).astype(np.float64)
-        last = (run.stderr.strip().splitlines() or ["(no output)"])[-1]
-        assert run.returncode == 77, f"the OpenGL depth script failed under {backend}: {run.stderr}"
-        reasons.append(f"{backend}: {last}")
-    message = "no OpenGL context here: " + "; ".join(reasons)
-    if os.environ.get("AFRO_REQUIRE_GL"):
-        pytest.fail(message)
-    pytest.skip(message)
+    run_opengl_script(_GL_DEPTH, [str(tmp_path / "scene.mjb"), str(tmp_path / "states.npz"), str(out),
+                                  str(cam.height), str(cam.width), str(cam_id)], tmp_path)
+    return np.load(out).reshape(len(data.qpos), -1).astype(np.float64)
 
 
 def test_depth_matches_mujocos_opengl_renderer_object_pixels_included(push_env, tmp_path):
