@@ -379,6 +379,54 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+/// `policy.feature_init = "standardize"` on the random-init control: the frozen encoder's output, measured by the
+/// run's own feature file (all 60 demo frames), starts and stays at zero mean and unit spread per dimension,
+/// where random inits of the same encoder spread far less; only the final LayerNorm moved.
+#[test]
+fn standardized_features_have_zero_mean_and_unit_spread_over_the_demos() {
+    let dir = scratch("feature-init");
+    let cfg = write_config(
+        &dir,
+        1,
+        "[policy]\nepochs = 1\nbatch = 8\neval_every = 1\neval_episodes = 2\neval_batch = 2\neval_max_steps = 4\n\
+         feature_init = \"standardize\"\n[policy.model.unet]\ndown_dims = [16, 32]\n",
+    );
+    let c = cfg.to_str().unwrap();
+    let o = afro()
+        .args(["run", c, "-s", "methods=[\"random-frozen\"]", "-s", "demos.point_frame=\"crop\""])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("the encoder's output standardised over the demos"), "{}", text(&o));
+    let run = dir.join("out/dial-turn/random-frozen/seed3");
+    let f = afro_report::features::Features::load(&run.join("features.safetensors")).unwrap();
+    assert_eq!((f.n, f.dim), (60, 64));
+    for d in 0..f.dim {
+        let col: Vec<f64> = (0..f.n).map(|i| f.features[i * f.dim + d] as f64).collect();
+        let mean = col.iter().sum::<f64>() / f.n as f64;
+        let std = (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / f.n as f64).sqrt();
+        assert!(mean.abs() < 1e-3 && (std - 1.0).abs() < 1e-3, "dimension {d}: mean {mean}, std {std}");
+    }
+    let probes = afro_report::probes::ProbeReport::load(&run.join("probes.json")).unwrap();
+    assert!((probes.encoders[0].1.spread - 1.0).abs() < 1e-2, "{:?}", probes.encoders[0]);
+    assert!(probes.random.iter().all(|r| r.spread < 0.5), "{:?}", probes.random);
+    let last = Checkpoint::load(&run.join("policy/last.safetensors")).unwrap();
+    let scale = last.params["encoder.final_projection.1.weight"].to_f32().unwrap();
+    assert!(scale.iter().all(|&g| g > 1.5), "the LayerNorm's unit scale divided by spreads under 1: {scale:?}");
+    // The config is checked before any work: the Point Transformer has no final LayerNorm to rescale, and an
+    // unknown value is named.
+    let o = afro()
+        .args(["run", c, "-s", "pretrain.model.encoder.kind=\"point_transformer\"", "-s", "methods=[\"dp3\"]"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("policy.feature_init = \"standardize\" rescales"), "{}", text(&o));
+    let o = afro().args(["run", c, "-s", "policy.feature_init=\"whiten\""]).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).contains("whiten"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 #[test]
 fn run_takes_an_adroit_task_through_both_methods_into_the_report() {
     // Demos with the door's sizes (agent_pos qpos[4:-2] = 24, action 28); the policy evaluates on the MJX door

@@ -5,7 +5,7 @@
 use crate::policy_ema::PolicyEma;
 use afro_models::afro::AfroConfig;
 use afro_models::dynamo::DynamoConfig;
-use afro_models::encoder::EncoderConfig;
+use afro_models::encoder::{EncoderConfig, EncoderKind};
 use afro_models::point_mae::PointMaeConfig;
 use afro_models::pointdif::PointDifConfig;
 use afro_models::policy::{EncoderMode, PolicyConfig};
@@ -270,6 +270,11 @@ pub struct PolicyStageConfig {
     /// protocol has it). Left out of the run identity while off.
     #[serde(skip_serializing_if = "PolicyEma::is_off")]
     pub ema: PolicyEma,
+    /// How the encoder's output starts: as its parameters give it (`none`, the paper) or rescaled per dimension to
+    /// zero mean and unit spread over the demos' frames (`standardize`, beyond the paper; see
+    /// `features::standardize_output`). Left out of the run identity while `none`.
+    #[serde(skip_serializing_if = "FeatureInit::is_none")]
+    pub feature_init: FeatureInit,
     /// The policy network; its `encoder` and `encoder_mode` come from the method and the pretraining config.
     pub model: PolicyConfig,
 }
@@ -292,8 +297,42 @@ impl Default for PolicyStageConfig {
             eval_max_steps: None,
             eval_points: None,
             ema: PolicyEma::default(),
+            feature_init: FeatureInit::None,
             model: PolicyConfig::default(),
         }
+    }
+}
+
+/// How the policy's encoder output is initialised (`policy.feature_init`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureInit {
+    /// As the encoder's parameters give it (the paper's).
+    #[default]
+    None,
+    /// Data-dependent: the final LayerNorm's scale and shift set so that each output dimension has zero mean
+    /// and unit standard deviation over the demos' frames, before training. DP3's PointNet max-pools over
+    /// mostly static scene points, so its output barely moves between frames (per-dimension spread about
+    /// 0.03, and far less where only the object differs), while the state enters the condition spread over
+    /// [-1, 1].
+    Standardize,
+}
+
+impl FeatureInit {
+    pub fn is_none(&self) -> bool {
+        *self == FeatureInit::None
+    }
+
+    /// `standardize` rescales the encoder's final LayerNorm, which only DP3's PointNet with `final_norm` has.
+    pub fn check_encoder(encoder: &EncoderConfig) -> anyhow::Result<()> {
+        ensure!(
+            encoder.kind == EncoderKind::Pointnet && encoder.pointnet.final_norm,
+            "policy.feature_init = \"standardize\" rescales the encoder's final LayerNorm, which only the PointNet \
+             encoder with final_norm = true has (this config: kind = {:?}, final_norm = {})",
+            encoder.kind,
+            encoder.pointnet.final_norm
+        );
+        Ok(())
     }
 }
 
@@ -409,6 +448,9 @@ impl RunConfig {
             bail!("policy.eval_max_steps must be at least 1 (leave it out for the task's cap)");
         }
         self.policy.ema.validate()?;
+        if self.policy.feature_init == FeatureInit::Standardize {
+            FeatureInit::check_encoder(self.encoder())?;
+        }
         if self.policy.eval_points == Some(0) {
             bail!("policy.eval_points must be at least 1 (leave it out for the demos' point count)");
         }

@@ -4,7 +4,7 @@
 //! With `policy.ema` the parameters' moving average is what is evaluated and saved (see [`policy_ema`]).
 
 use crate::checkpoint::{self, Checkpoint};
-use crate::config::{Compute, MethodConfig, PolicyStageConfig, Pretraining, RunConfig};
+use crate::config::{Compute, FeatureInit, MethodConfig, PolicyStageConfig, Pretraining, RunConfig};
 use crate::dataset::Demos;
 use crate::metrics::MetricsLog;
 use crate::normalize::{Limits, Normalizer};
@@ -303,6 +303,16 @@ pub fn run(
             let params = init.init(py, seed).map_err(describe)?;
             if let Some(from) = encoder_from {
                 load_encoder(&params, from)?;
+            }
+            if p.feature_init == FeatureInit::Standardize {
+                let spread = crate::features::standardize_output(py, &params, &pc.encoder, demos, &norm)
+                    .context("policy.feature_init = \"standardize\"")?;
+                if !quiet {
+                    eprintln!(
+                        "{task}: the encoder's output standardised over the demos (per-dimension spread {:.4} -> {:.4})",
+                        spread.before, spread.after
+                    );
+                }
             }
             let params = params.into_any();
             let state = train.init_state(py, &params).map_err(describe)?;
