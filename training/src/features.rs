@@ -135,9 +135,7 @@ pub fn standardize_output(
     crate::config::FeatureInit::check_encoder(encoder)?;
     let describe = afro_lowering::error::py_error(py);
     let frames = FrameEncoder::new(py, encoder, demos.shape.points)?;
-    let all = all_frames(demos);
-    let stride = all.len().div_ceil(STANDARDIZE_FRAMES).max(1);
-    let picks: Vec<(usize, usize)> = all.into_iter().step_by(stride).collect();
+    let picks = evenly_spaced_frames(demos, STANDARDIZE_FRAMES);
     anyhow::ensure!(picks.len() >= 2, "policy.feature_init = \"standardize\" needs at least 2 demo frames");
     let measure = |p: &Bound<'_, PyDict>| -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
         let z = frames.encode(py, &frames.params_from(py, p)?, demos, norm, &picks)?;
@@ -168,7 +166,7 @@ pub fn standardize_output(
 }
 
 /// Per column of a row-major `[n, dim]` matrix: mean and (population) standard deviation.
-fn column_mean_std(z: &[f32], dim: usize) -> (Vec<f64>, Vec<f64>) {
+pub(crate) fn column_mean_std(z: &[f32], dim: usize) -> (Vec<f64>, Vec<f64>) {
     let n = (z.len() / dim) as f64;
     let mut mean = vec![0f64; dim];
     for row in z.chunks_exact(dim) {
@@ -190,6 +188,13 @@ pub fn all_frames(demos: &Demos) -> Vec<(usize, usize)> {
     demos.episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect()
 }
 
+/// At most `max_frames` (episode, step) picks, evenly spaced over all the demos' frames.
+pub fn evenly_spaced_frames(demos: &Demos, max_frames: usize) -> Vec<(usize, usize)> {
+    let all = all_frames(demos);
+    let stride = all.len().div_ceil(max_frames.max(1)).max(1);
+    all.into_iter().step_by(stride).collect()
+}
+
 /// The normaliser a checkpoint was trained with.
 pub fn checkpoint_normalizer(ck: &Checkpoint) -> anyhow::Result<Normalizer> {
     serde_json::from_str(&ck.meta.normalizer).context("the checkpoint's normaliser")
@@ -207,10 +212,7 @@ pub fn write(
     let norm = checkpoint_normalizer(&ck)?;
     let frames = FrameEncoder::new(py, encoder, demos.shape.points)?;
     let params = frames.checkpoint_params(py, &ck, policy_checkpoint)?;
-    // Evenly spaced (episode, frame) picks.
-    let all = all_frames(demos);
-    let stride = all.len().div_ceil(max_frames.max(1)).max(1);
-    let picks: Vec<(usize, usize)> = all.into_iter().step_by(stride).collect();
+    let picks = evenly_spaced_frames(demos, max_frames);
     let features = frames.encode(py, &params, demos, &norm, &picks)?;
     let s_dim = demos.shape.agent_pos_dim;
     let mut state = Vec::with_capacity(picks.len() * s_dim);

@@ -12,7 +12,7 @@
 use crate::checkpoint::Checkpoint;
 use crate::config::RunConfig;
 use crate::dataset::Demos;
-use crate::features::{all_frames, checkpoint_normalizer, FrameEncoder};
+use crate::features::{all_frames, checkpoint_normalizer, column_mean_std, FrameEncoder};
 use afro_models::encoder::EncoderConfig;
 use afro_report::probe::linear_probe_split;
 pub use afro_report::probes::{EncoderScores, ProbeReport, ProbeSpec, Spread};
@@ -82,14 +82,11 @@ pub fn spread(features: &[f32], dim: usize) -> f64 {
     if n == 0 {
         return 0.0;
     }
-    let mut total = 0.0;
-    for j in 0..dim {
-        let col = (0..n).map(|i| features[i * dim + j] as f64);
-        let mean = col.clone().sum::<f64>() / n as f64;
-        let var = col.map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
-        total += var.sqrt();
+    if dim == 0 {
+        return f64::NAN; // the mean over no dimensions
     }
-    total / dim as f64
+    let (_, std) = column_mean_std(features, dim);
+    std.iter().sum::<f64>() / dim as f64
 }
 
 /// The probes a run config implies: the state change over its pretraining interval, its executed action chunk.
