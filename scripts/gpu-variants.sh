@@ -14,8 +14,29 @@ task=$(for n in $names; do ls "$tmp/$n" 2>/dev/null || true; done | grep -v '^de
 docs=${DOCS:-docs/results-variants/$task}
 mkdir -p "$docs"
 cp "$tmp/variants.txt" "$docs/variants.txt"
+# A variant the machine's end cut short (no summary.json: taken back, or the budget ran out) keeps what it
+# finished: its evaluations, its training log (gzipped, as afro report reads it), its encoder, its configs and
+# its log without JAX's short compiles and Warp's module lines (those of protocol-wait).
+file_unfinished() {
+  local src=$1 dest=$2 n=$3
+  rm -rf "$dest" && mkdir -p "$dest"
+  (cd "$src" && find . \( -name eval.jsonl -o -name metrics.jsonl -o -name encoder.safetensors -o -name run.toml \
+    -o -name config.toml -o -path './demos/*.json' \) -print0 | tar --null -cf - -T -) | (cd "$dest" && tar -xf -)
+  find "$dest" -name metrics.jsonl -exec gzip -9nf {} +
+  if [ -f "$tmp/$n.log" ]; then
+    mkdir -p "$dest/logs"
+    grep -v '^Module \|solver iterations\|To disable\|Finished tracing\|Compiling \|in 0\.[0-9]* sec' "$tmp/$n.log" \
+      | gzip -9n > "$dest/logs/$n.log.gz"
+  fi
+  echo "$machine" > "$dest/machine.txt"
+  echo "$n: unfinished, $(find "$dest" -name eval.jsonl -exec cat {} + | grep -c '"epoch"') evaluations filed"
+}
 for n in $names; do
   [ -d "$tmp/$n" ] || { echo "$n: nothing came back"; continue; }
+  if ! compgen -G "$tmp/$n/*/*/seed*/summary.json" > /dev/null; then
+    file_unfinished "$tmp/$n" "$docs/$n" "$n"
+    continue
+  fi
   # gpu-results.sh takes one protocol's archive: the variant's out directory with its log at the root.
   cp "$tmp/$n.log" "$tmp/$n/$n.log" 2>/dev/null || true
   tar -C "$tmp/$n" -czf "$tmp/$n.tgz" .
@@ -27,7 +48,7 @@ for f in average.md average.jsonl samplers.md samplers.jsonl starts.md starts.js
 done
 # The scores are each variant's report's (report.csv, written by gpu-results.sh's `afro report`): one row per run.
 python3 - "$docs" $names <<'PY'
-import csv, pathlib, sys
+import csv, json, pathlib, sys
 docs, names = pathlib.Path(sys.argv[1]), sys.argv[2:]
 settings = {l.split()[0]: " ".join(l.split()[1:]) for l in (docs / "variants.txt").read_text().splitlines()
             if l.strip() and not l.startswith("#")}
@@ -35,6 +56,14 @@ rows = ["| variant | settings | method | evaluations | best | top-3 | top-5 |", 
 for n in names:
     report = docs / n / "report.csv"
     if not report.is_file():
+        # An unfinished variant (no report): its evaluations so far, a top-k left blank with fewer than k.
+        for ev in sorted((docs / n).glob("*/*/seed*/policy/eval.jsonl")):
+            rates = sorted((json.loads(l)["success_rate"] for l in ev.read_text().splitlines() if l.strip()),
+                           reverse=True)
+            if rates:
+                top = [f"{100 * sum(rates[:k]) / k:.1f}" if len(rates) >= k else "" for k in (3, 5)]
+                rows.append(f"| {n} | `{settings.get(n, '')}` | {ev.parents[2].name} | {len(rates)} (unfinished) | "
+                            f"{100 * rates[0]:.0f} | {top[0]} | {top[1]} |")
         continue
     for r in csv.DictReader(report.open()):
         if not r["best"]:

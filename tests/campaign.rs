@@ -332,6 +332,58 @@ fn policy_variants_run_side_by_side_and_are_filed_with_one_table() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+/// A variant the machine's end cut short (evaluations, no summary) is filed with what it finished, its training
+/// log gzipped and its log without the short compiles, and its row in the table counts its evaluations and leaves
+/// a top-k blank where it has fewer than k; a variant of which nothing came back is named.
+#[test]
+fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
+    let dir = common::scratch("campaign", "unfinished");
+    let archive = dir.join("archive");
+    let policy = archive.join("cut/dial-turn/dp3/seed0/policy");
+    std::fs::create_dir_all(&policy).unwrap();
+    std::fs::create_dir_all(archive.join("cut/demos")).unwrap();
+    std::fs::write(archive.join("variants.txt"), "# comment\ncut -s policy.epochs=100\ngone -s policy.epochs=5\n")
+        .unwrap();
+    std::fs::write(archive.join("cut/run.toml"), "tasks = [\"dial-turn\"]\n").unwrap();
+    std::fs::write(archive.join("cut/demos/dial-turn.json"), "{}").unwrap();
+    let evals: String = [(10, 0.1), (20, 0.5), (30, 0.3)]
+        .iter()
+        .map(|(e, r)| format!("{{\"epoch\":{e},\"success_rate\":{r}}}\n"))
+        .collect();
+    std::fs::write(policy.join("eval.jsonl"), &evals).unwrap();
+    std::fs::write(policy.join("metrics.jsonl"), "{\"epoch\":1,\"loss\":0.5}\n").unwrap();
+    std::fs::write(policy.join("last.safetensors"), "checkpoint").unwrap();
+    std::fs::write(
+        archive.join("cut.log"),
+        "demos: 25 of 25 kept\nFinished tracing f for jit in 0.1 sec\nFinished XLA compilation of jit(g) in 0.5 sec\n\
+         Finished XLA compilation of jit(train_step_loss) in 57.3 sec\n",
+    )
+    .unwrap();
+    let tgz = dir.join("runs.tgz");
+    let o = Command::new("tar").arg("-C").arg(&archive).arg("-czf").arg(&tgz).arg(".").output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let docs = dir.join("docs");
+    let o = script("gpu-variants.sh").arg(&tgz).arg("CPU test").env("DOCS", &docs).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("cut: unfinished, 3 evaluations filed"), "{}", text(&o));
+    assert!(text(&o).contains("gone: nothing came back"), "{}", text(&o));
+    let filed = docs.join("cut/dial-turn/dp3/seed0/policy");
+    assert_eq!(std::fs::read_to_string(filed.join("eval.jsonl")).unwrap(), evals);
+    assert!(filed.join("metrics.jsonl.gz").is_file() && !filed.join("metrics.jsonl").exists());
+    assert!(!filed.join("last.safetensors").exists(), "no checkpoint is filed");
+    assert!(docs.join("cut/run.toml").is_file() && docs.join("cut/demos/dial-turn.json").is_file());
+    assert_eq!(std::fs::read_to_string(docs.join("cut/machine.txt")).unwrap().trim(), "CPU test");
+    let log = Command::new("gzip").arg("-dc").arg(docs.join("cut/logs/cut.log.gz")).output().unwrap();
+    let log = String::from_utf8_lossy(&log.stdout);
+    assert!(log.contains("demos: 25 of 25 kept") && log.contains("train_step_loss) in 57.3 sec"), "{log}");
+    assert!(!log.contains("Finished tracing") && !log.contains("in 0.5 sec"), "{log}");
+    // Best 50 %; top-3 the mean of all three, (50 + 30 + 10) / 3; top-5 blank.
+    let table = std::fs::read_to_string(docs.join("variants.md")).unwrap();
+    assert!(table.contains("| cut | `-s policy.epochs=100` | dp3 | 3 (unfinished) | 50 | 30.0 |  |"), "{table}");
+    assert!(!table.contains("| gone |"), "{table}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// `device-gpu.sh stop METHOD` ends that method's processes and no other (nor the shell that runs it, whose own
 /// command line names the method too).
 #[test]
