@@ -7,9 +7,14 @@ vary) and on every third frame of whole expert episodes, with and without the ta
 init of DP3's PointNet (the torch default init, scripts/probe_object.random_pointnet):
 - the per-dimension standard deviation of the output over the first frames and over the episode frames;
 - a least-squares read-out of the object's start y (scaled to [-1, 1]) from the raw outputs: its held-out R²,
-  the norm of its weights, and the output's spread along those weights over either set of frames.
+  the norm of its weights, and the output's spread along those weights over either set of frames;
+- the same read-out's weights' norm once each output is standardised over the episode frames (what
+  `policy.feature_init = "standardize"` does over the demos): the weight a policy must learn to read the object
+  from standardised features, small where the object moves the outputs as much as the arm does.
+Trained encoders (`--encoder LABEL=PATH`, a PyTorch-named PointNet such as a run's `encoder.safetensors`) are
+measured beside the random inits.
 
-    python scripts/feature_scale.py sweep [--starts 200] [--episodes 10] [--inits 2]
+    python scripts/feature_scale.py sweep [--starts 200] [--episodes 10] [--inits 2] [--encoder afro=PATH]
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ def main() -> None:
     ap.add_argument("--inits", type=int, default=2, help="random inits (seeds 1000, 1001, ...)")
     ap.add_argument("--alpha", type=float, default=1e-3)
     ap.add_argument("--above", type=float, default=0.01, help="world height of the table-free cloud's floor (m)")
+    ap.add_argument("--encoder", action="append", default=[], metavar="LABEL=PATH", help="a trained PointNet")
     a = ap.parse_args()
     probe_object, first_frame = _script("probe_object"), _script("probe_first_frame")
     from afro_loops.rollout import ExpertCollector  # pylint: disable=import-outside-toplevel
@@ -66,8 +72,12 @@ def main() -> None:
     train = np.arange(a.starts) % 4 != 0
     print(f"| {a.task}, 512 points | init | output std per dimension: first frames / episode frames | "
           "read-out of the start's y from raw outputs: held-out R² | weights' norm | "
-          "spread along the weights: first frames / episode frames |")
-    print("|---|---|---|---|---|---|")
+          "spread along the weights: first frames / episode frames | weights' norm, outputs standardised |")
+    print("|---|---|---|---|---|---|---|")
+    encoders = [(str(1000 + i), probe_object.random_pointnet(1000 + i), "") for i in range(a.inits)]
+    for spec in a.encoder:
+        label, path = spec.split("=", 1)
+        encoders.append((label, *probe_object.load_encoder(path)))
     for floor, name in ((None, "with the table"), (a.above, "above the table")):
         fc = first_frame.sample(first_clouds, 512, floor)
         ec = first_frame.sample(episode_clouds, 512, floor)
@@ -78,13 +88,15 @@ def main() -> None:
         def normalised(c):
             return 2 * (c - lo) / np.maximum(hi - lo, 1e-6) - 1
 
-        for i in range(a.inits):
-            w = probe_object.random_pointnet(1000 + i)
-            zf, ze = probe_object.pointnet(w, "", normalised(fc)), probe_object.pointnet(w, "", normalised(ec))
+        for label, w, prefix in encoders:
+            zf, ze = probe_object.pointnet(w, prefix, normalised(fc)), probe_object.pointnet(w, prefix, normalised(ec))
             r2, beta = read_out(zf, y, train, a.alpha)
             u = beta / np.linalg.norm(beta)
-            print(f"| {name} | {1000 + i} | {zf.std(0).mean():.4f} / {ze.std(0).mean():.4f} | {r2:.3f} | "
-                  f"{np.linalg.norm(beta):.1f} | {(zf @ u).std():.4f} / {(ze @ u).std():.4f} |", flush=True)
+            m, sd = ze.mean(0), np.maximum(ze.std(0), 1e-8)
+            _, beta_std = read_out((zf - m) / sd, y, train, a.alpha)
+            print(f"| {name} | {label} | {zf.std(0).mean():.4f} / {ze.std(0).mean():.4f} | {r2:.3f} | "
+                  f"{np.linalg.norm(beta):.1f} | {(zf @ u).std():.4f} / {(ze @ u).std():.4f} | "
+                  f"{np.linalg.norm(beta_std):.2f} |", flush=True)
 
 
 if __name__ == "__main__":
