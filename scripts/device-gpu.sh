@@ -8,6 +8,8 @@
 #     machine, ignored; the MetaWorld archive, Warp's CPU compiler and metaworld, is optional for Adroit jobs)
 #     carry .device     -> device-gpu.sh setup   (joins the parts, checks them against .device/parts.sha256,
 #                                                 unpacks, installs the afro wheel)
+#     (when .device has grown past a call beside the tree: `device-gpu.sh fit` here first moves its largest files,
+#      cut where larger than a call, into part folders, and says what to carry)
 #     (one folder per call: a call carries at most 64 MiB with the working tree, ~23 MiB)
 #     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need the MetaWorld archive)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
@@ -51,9 +53,20 @@ archive_results() {
     -o -name '*.png' -o -name '*.svg' -o -name '*.toml' -o -name '*.log' -o -name '*.txt' \
     -o -name encoder.safetensors \) -print0 | tar --null -czf "$OUT/runs.tgz" -T -)
 }
+# return_archive NAME TAR-ARGS...: $OUT/NAME (tar.xz, threads on every core), cut into NAME.part00, ... where it
+# is over a returned file's 16 MiB (join them here with `cat NAME.part* > NAME`).
+return_archive() {
+  local name=$1; shift
+  tar -cf - "$@" 2>/dev/null | xz -6 -T0 > "$OUT/$name"
+  if [ "$(stat -c %s "$OUT/$name")" -gt $(( 16 * 1048576 )) ]; then
+    split -b $(( 15 * 1048576 )) -d "$OUT/$name" "$OUT/$name.part" && rm "$OUT/$name"
+  fi
+}
 # The variants of a variants file (variants-start, pair-after): one "NAME ARGS..." line each, blank and comment
 # lines left out.
 variant_lines() { grep -Ev '^[[:space:]]*(#|$)' "$1"; }
+# The carried files named PATTERN, in .device or in a part folder `fit` moved them to.
+device_files() { compgen -G ".device/$1"; compgen -G ".device-p[0-9]*/$1"; compgen -G ".device-joined/$1"; true; }
 # detached LOG CMD...: CMD in its own process session (setsid), so it runs on between calls while the machine is
 # held, with the MetaWorld kernels carried here, unbuffered output and JAX's compile log (the profile's source).
 detached() {
@@ -64,15 +77,31 @@ detached() {
 # carries at most 64 MiB with it; 4 MiB are left for the tree to grow) and spreads them over .device-p0,
 # .device-p1, ... (largest first, each into the first folder with room); .device/parts.sha256 checks the joins.
 # CALL_BYTES and TREE_BYTES replace the limit and the tree's measured size (the tests use them).
-place_parts() {
-  local stage=$1 tree budget part size placed i
-  tree=${TREE_BYTES:-$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 stat -c %s | awk '{s += $1} END {print s}')}
+tree_bytes() {
+  echo "${TREE_BYTES:-$( (git ls-files -z; git ls-files -z --others --exclude-standard) | xargs -0 stat -c %s | awk '{s += $1} END {print s}')}"
+}
+# What one call may carry beside the working tree, in bytes (refused when nothing is left).
+call_room() {
+  local tree budget
+  tree=$(tree_bytes)
   budget=$(( ${CALL_BYTES:-$(( 60 * 1048576 ))} - tree ))
   [ "$budget" -gt 0 ] || { echo "the working tree ($tree bytes) leaves no room for a part in a call" >&2; return 1; }
+  echo "$budget"
+}
+folder_bytes() { find "$1" -type f -printf '%s\n' | awk '{s += $1} END {print s + 0}'; }
+place_parts() {
+  local stage=$1 budget part size placed i
+  budget=$(call_room) || return 1
+  # The checksums of pieces `fit` cut (any archive but these two) are kept.
+  local kept
+  kept=$(grep -v ' core.tar.xz$\| extra.tar.xz$' .device/parts.sha256 2>/dev/null || true)
   mkdir -p .device && (cd "$stage" && sha256sum core.tar.xz extra.tar.xz) > .device/parts.sha256
+  [ -z "$kept" ] || echo "$kept" >> .device/parts.sha256
   rm -f "$stage"/xzpart* "$stage"/extrapart*
   split -b "$budget" -d "$stage/core.tar.xz" "$stage/xzpart"
   split -b "$budget" -d "$stage/extra.tar.xz" "$stage/extrapart"
+  # Files `fit` moved out of .device go back there before the part folders are made anew.
+  find .device-p[0-9]* -maxdepth 1 -type f ! -name 'xzpart*' ! -name 'extrapart*' -exec mv -t .device {} + 2>/dev/null
   rm -rf .device-p[0-9]*
   local -a room=()
   while read -r size part; do
@@ -84,7 +113,7 @@ place_parts() {
     room[placed]=$(( room[placed] - size ))
     mv "$part" ".device-p$placed/"
   done < <(stat -c '%s %n' "$stage"/xzpart* "$stage"/extrapart* | sort -rn)
-  echo "parts of at most $budget bytes (the working tree is $tree) in ${#room[@]} folders, one call each:"
+  echo "parts of at most $budget bytes (the working tree is $(tree_bytes)) in ${#room[@]} folders, one call each:"
   ls -la .device-p*
 }
 # Whether a policy checkpoint keeps its optimised parameters beside the moving average (`params/online.NAME`,
@@ -98,7 +127,7 @@ sys.exit(0 if any(k.startswith("params/online.") for k in json.loads(f.read(n)))
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
 join_parts() {
   local name=$1 prefix=$2 out=$3 want
-  find .device-p* -name "$prefix*" -printf '%f %p\n' 2>/dev/null | sort | cut -d' ' -f2 | xargs -r cat > "$out"
+  find .device .device-p* -name "$prefix*" -printf '%f %p\n' 2>/dev/null | sort | cut -d' ' -f2 | xargs -r cat > "$out"
   want=$(grep " $name.tar.xz\$" .device/parts.sha256 2>/dev/null | cut -d' ' -f1)
   [ -n "$want" ] || { echo "no checksum of $name.tar.xz in .device/parts.sha256 (run pack)" >&2; return 1; }
   [ "$(sha256sum < "$out" | cut -d' ' -f1)" = "$want" ] && return 0
@@ -163,6 +192,35 @@ case $what in
   receive)
     ls -la .device-p* 2>&1
     ;;
+  fit)
+    # Here, before carrying: while .device (the afro wheel, the kernel and XLA caches) would not fit one call
+    # beside the working tree, its largest file moves into the first part folder with room (a new one where
+    # none has); setup finds each where it is. Prints the folders to carry, each in its own call.
+    set -e
+    budget=$(call_room)
+    while [ "$(folder_bytes .device)" -gt "$budget" ]; do
+      line=$(find .device -maxdepth 1 -type f ! -name parts.sha256 -printf '%s %p\n' | sort -rn | head -1)
+      [ -n "$line" ] || { echo ".device/parts.sha256 alone is over a call's room ($budget bytes)" >&2; exit 1; }
+      size=${line%% *} file=${line#* }
+      if [ "$size" -gt "$budget" ]; then
+        # Larger than a call (an XLA cache): cut in pieces, its checksum beside the parts' so setup checks the join.
+        (cd .device && sha256sum "$(basename "$file")") >> .device/parts.sha256
+        split -b "$budget" -d "$file" "$file.part" && rm "$file"
+        echo "cut $(basename "$file") ($size bytes) in pieces of $budget"
+        continue
+      fi
+      dest=
+      for d in $(ls -d .device-p[0-9]* 2>/dev/null | sort -V); do
+        [ $(( $(folder_bytes "$d") + size )) -le "$budget" ] && { dest=$d; break; }
+      done
+      if [ -z "$dest" ]; then
+        n=0; while [ -e ".device-p$n" ]; do n=$((n + 1)); done
+        dest=.device-p$n && mkdir "$dest"
+      fi
+      mv "$file" "$dest/" && echo "moved $(basename "$file") ($size bytes) into $dest"
+    done
+    echo "carry, one call each: $(ls -d .device-p[0-9]* 2>/dev/null | sort -V | tr '\n' ' ')then .device ($(folder_bytes .device) bytes; $budget fit beside the tree)"
+    ;;
   repart)  # the archives of the last pack, cut anew for the working tree as it is now (no download)
     set -e
     stage=${STAGE:-/tmp/afro-gpu-stage}
@@ -189,16 +247,23 @@ case $what in
       echo "no complete MetaWorld archive: Adroit only ($(cat /tmp/extra-join.txt))"
     fi
     cp -r /tmp/unpack/site/. "$SITE/"
-    python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
+    # Files `fit` cut in pieces (an XLA cache larger than a call), joined and checked into .device-joined/.
+    rm -rf .device-joined && mkdir -p .device-joined
+    { grep -v ' core.tar.xz$\| extra.tar.xz$' .device/parts.sha256 || true; } | while read -r _ name; do
+      join_parts "${name%.tar.xz}" "$name.part" ".device-joined/$name" || rm -f ".device-joined/$name"
+    done
+    wheel=$(device_files 'afro-*.whl' | head -1)
+    [ -n "$wheel" ] || { echo "no afro wheel in .device or a part folder (maturin build, then fit)" >&2; exit 1; }
+    python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade "$wheel"
     # Caches an earlier machine returned (`CACHES=1 ... experts-wait` or `protocol-wait`): Warp's kernels (sm_90,
     # for H100 and H200) and XLA's executables (used only where the device kind matches, so one archive per kind
     # may be carried, e.g. jax-cache-h100.tar.xz beside jax-cache-h200.tar.xz: their keys differ) save most of
     # the first compiles.
-    if [ -f .device/warp-cache.tar.xz ]; then mkdir -p .device-experts && tar -C .device-experts -xJf .device/warp-cache.tar.xz; fi
-    for c in .device/jax-cache*.tar.xz; do [ -f "$c" ] && mkdir -p .device-home && tar -C .device-home -xJf "$c"; done
+    for c in $(device_files warp-cache.tar.xz); do mkdir -p .device-experts && tar -C .device-experts -xJf "$c"; done
+    for c in $(device_files 'jax-cache*.tar.xz'); do mkdir -p .device-home && tar -C .device-home -xJf "$c"; done
     # Warp's kernels of the MetaWorld tasks (pack's warp-mw-all), where the protocol's processes look for them.
-    for c in .device/warp-mw-*.tar.xz; do [ -f "$c" ] && mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
-    if [ -f .device/adroit-assets.tar.xz ]; then tar -C "$SITE" -xJf .device/adroit-assets.tar.xz; fi
+    for c in $(device_files 'warp-mw-*.tar.xz'); do mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
+    for c in $(device_files adroit-assets.tar.xz); do tar -C "$SITE" -xJf "$c"; done
     # Expert runs an earlier machine returned (experts-wait's TASK.tar, put in .device/experts/): experts-start
     # then resumes them, so training time adds up over device sessions.
     for t in .device/experts/*.tar; do
@@ -246,7 +311,9 @@ PY
   realworld)
     # Point Transformer AFRO pretraining on an ingested recording (needs only the afro wheel and the host's JAX:
     # carry .device with the wheel and blocks.mcap, made by `afro ingest depth`).
-    python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade .device/afro-*.whl
+    wheel=$(device_files 'afro-*.whl' | head -1)
+    [ -n "$wheel" ] || { echo "no afro wheel in .device or a part folder (maturin build, then fit)" >&2; exit 1; }
+    python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade "$wheel"
     {
       nvidia-smi --query-gpu=name,memory.total --format=csv
       python3 -m afro bench models --encoder pointnet --points 1024 --windows 32 --pairs 8 --iters 10
@@ -352,10 +419,10 @@ PY
       grep -v "$WARP_NOISE" "$log" | grep -v 'Finished tracing\|Compiling \|in 0\.[0-9]* sec' | tail -n 40
     done
     archive_results "$runs"
-    if [ -n "${CACHES:-}" ]; then
+    if [ "${CACHES:-0}" = 1 ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.
-      tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null
-      tar -C "$PWD" -cJf "$OUT/warp-protocol.tar.xz" .device-warp 2>/dev/null
+      return_archive jax-cache.tar.xz -C "$PWD/.device-home" jax-cache
+      return_archive warp-protocol.tar.xz -C "$PWD" .device-warp
     fi
     ls -la "$OUT"
     ;;
@@ -426,15 +493,16 @@ PY
       cp "$log" "$OUT/"
       [ -d "$ex/$task" ] && tar -C "$ex" -cf "$OUT/$task.tar" "$task"
     done
-    if [ -n "${CACHES:-}" ]; then
-      # The compiled Warp kernels and XLA executables, for a later machine to start warm (if under 16 MiB).
-      tar -C "$ex" -cJf "$OUT/warp-cache.tar.xz" $(cd "$ex" && ls -d warp-* 2>/dev/null) 2>/dev/null
-      tar -C "$PWD/.device-home" -cJf "$OUT/jax-cache.tar.xz" jax-cache 2>/dev/null
+    if [ "${CACHES:-0}" = 1 ]; then
+      # The compiled Warp kernels and XLA executables, for a later machine to start warm.
+      # shellcheck disable=SC2046
+      return_archive warp-cache.tar.xz -C "$ex" $(cd "$ex" && ls -d warp-* 2>/dev/null)
+      return_archive jax-cache.tar.xz -C "$PWD/.device-home" jax-cache
       ls -la "$OUT"
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|repart|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim|starts] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|fit|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim|starts] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

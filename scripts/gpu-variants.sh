@@ -30,6 +30,8 @@ file_unfinished() {
   fi
   echo "$machine" > "$dest/machine.txt"
   echo "$n: unfinished, $(find "$dest" -name eval.jsonl -exec cat {} + | grep -c '"epoch"') evaluations filed"
+  # `afro report` reads a run without summary.json from its path and marks it unfinished.
+  "${AFRO:-target/release/afro}" report "$dest" --out "$dest" 2>&1 | tail -3 | sed "s/^/$n: /"
 }
 for n in $names; do
   [ -d "$tmp/$n" ] || { echo "$n: nothing came back"; continue; }
@@ -46,9 +48,10 @@ done
 for f in average.md average.jsonl samplers.md samplers.jsonl starts.md starts.jsonl pair.log; do
   if [ -f "$tmp/$f" ]; then cp "$tmp/$f" "$docs/$f"; fi
 done
-# The scores are each variant's report's (report.csv, written by gpu-results.sh's `afro report`): one row per run.
+# The scores are each variant's report's (report.csv, written by `afro report`): one row per run; a variant
+# without summary.json is marked unfinished, and a top-k over fewer than k evaluations gets the report's `*`.
 python3 - "$docs" $names <<'PY'
-import csv, json, pathlib, sys
+import csv, pathlib, sys
 docs, names = pathlib.Path(sys.argv[1]), sys.argv[2:]
 settings = {l.split()[0]: " ".join(l.split()[1:]) for l in (docs / "variants.txt").read_text().splitlines()
             if l.strip() and not l.startswith("#")}
@@ -56,20 +59,15 @@ rows = ["| variant | settings | method | evaluations | best | top-3 | top-5 |", 
 for n in names:
     report = docs / n / "report.csv"
     if not report.is_file():
-        # An unfinished variant (no report): its evaluations so far, a top-k left blank with fewer than k.
-        for ev in sorted((docs / n).glob("*/*/seed*/policy/eval.jsonl")):
-            rates = sorted((json.loads(l)["success_rate"] for l in ev.read_text().splitlines() if l.strip()),
-                           reverse=True)
-            if rates:
-                top = [f"{100 * sum(rates[:k]) / k:.1f}" if len(rates) >= k else "" for k in (3, 5)]
-                rows.append(f"| {n} | `{settings.get(n, '')}` | {ev.parents[2].name} | {len(rates)} (unfinished) | "
-                            f"{100 * rates[0]:.0f} | {top[0]} | {top[1]} |")
         continue
+    finished = any((docs / n).glob("*/*/seed*/summary.json"))
     for r in csv.DictReader(report.open()):
         if not r["best"]:
             continue  # a run with no evaluation
-        rows.append(f"| {n} | `{settings.get(n, '')}` | {r['method']} | {r['evaluations']} | "
-                    f"{100 * float(r['best']):.0f} | {100 * float(r['top3']):.1f} | {100 * float(r['top5']):.1f} |")
+        count = int(r["evaluations"])
+        top = [f"{100 * float(r[key]):.1f}{'*' if count < k else ''}" for key, k in (("top3", 3), ("top5", 5))]
+        rows.append(f"| {n} | `{settings.get(n, '')}` | {r['method']} | {count}{'' if finished else ' (unfinished)'} | "
+                    f"{100 * float(r['best']):.0f} | {top[0]} | {top[1]} |")
 table = "\n".join(rows) + "\n"
 (docs / "variants.md").write_text(table)
 print(table)

@@ -363,7 +363,7 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
     let o = Command::new("tar").arg("-C").arg(&archive).arg("-czf").arg(&tgz).arg(".").output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     let docs = dir.join("docs");
-    let o = script("gpu-variants.sh").arg(&tgz).arg("CPU test").env("DOCS", &docs).output().unwrap();
+    let o = script("gpu-variants.sh").arg(&tgz).arg("CPU test").env("DOCS", &docs).env("AFRO", AFRO).output().unwrap();
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("cut: unfinished, 3 evaluations filed"), "{}", text(&o));
     assert!(text(&o).contains("gone: nothing came back"), "{}", text(&o));
@@ -377,9 +377,12 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
     let log = String::from_utf8_lossy(&log.stdout);
     assert!(log.contains("demos: 25 of 25 kept") && log.contains("train_step_loss) in 57.3 sec"), "{log}");
     assert!(!log.contains("Finished tracing") && !log.contains("in 0.5 sec"), "{log}");
-    // Best 50 %; top-3 the mean of all three, (50 + 30 + 10) / 3; top-5 blank.
+    // Best 50 %; top-3 the mean of all three, (50 + 30 + 10) / 3; top-5 the same over the three there are,
+    // marked. The variant's own report (afro report on a run without summary.json) marks it unfinished too.
     let table = std::fs::read_to_string(docs.join("variants.md")).unwrap();
-    assert!(table.contains("| cut | `-s policy.epochs=100` | dp3 | 3 (unfinished) | 50 | 30.0 |  |"), "{table}");
+    assert!(table.contains("| cut | `-s policy.epochs=100` | dp3 | 3 (unfinished) | 50 | 30.0 | 30.0* |"), "{table}");
+    let report = std::fs::read_to_string(docs.join("cut/report.md")).unwrap();
+    assert!(report.contains("| dial-turn | dp3 | 0 | 3 (unfinished) | 50.0 | 30.0 | 30.0 |"), "{report}");
     assert!(!table.contains("| gone |"), "{table}");
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -535,5 +538,73 @@ fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
     // A tree that leaves no room is refused with its size.
     let o = repart("2600");
     assert!(!o.status.success() && text(&o).contains("the working tree (2600 bytes) leaves no room"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// `fit` moves what of `.device` does not fit one call beside the tree into part folders, largest first, cutting
+/// a file larger than a call (an XLA cache) into checked pieces that join back; `repart` then brings the moved
+/// files back into `.device` before it makes the part folders anew, keeping the pieces' checksum.
+#[test]
+fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back() {
+    let dir = common::scratch("campaign", "fit");
+    let bytes = |n: u32, salt: u32| -> Vec<u8> {
+        (0..n).map(|i| ((i ^ salt).wrapping_mul(2_654_435_761) >> 11) as u8).collect()
+    };
+    let (core, extra, wheel, cache) = (bytes(1_200, 1), bytes(600, 2), bytes(1_500, 3), bytes(5_000, 4));
+    let stage = dir.join("stage");
+    std::fs::create_dir_all(&stage).unwrap();
+    std::fs::write(stage.join("core.tar.xz"), &core).unwrap();
+    std::fs::write(stage.join("extra.tar.xz"), &extra).unwrap();
+    record_checksums(&dir, &stage, &["core.tar.xz", "extra.tar.xz"]);
+    std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
+    std::fs::write(dir.join(".device-p0/xzpart00"), &core).unwrap();
+    std::fs::write(dir.join(".device-p0/extrapart00"), &extra).unwrap();
+    std::fs::remove_dir_all(&stage).unwrap();
+    std::fs::write(dir.join(".device/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl"), &wheel).unwrap();
+    std::fs::write(dir.join(".device/jax-cache-h200.tar.xz"), &cache).unwrap();
+    // A call of 2,500 bytes beside a tree of 500: 2,000 bytes a folder.
+    let run = |args: &[&str]| {
+        let mut c = device_gpu(&dir, args);
+        c.env("STAGE", &stage).env("CALL_BYTES", "2500").env("TREE_BYTES", "500").output().unwrap()
+    };
+    let folder_bytes = |name: &str| -> u64 { walk(&dir.join(name)).iter().map(|f| f.metadata().unwrap().len()).sum() };
+    let o = run(&["fit"]);
+    assert!(o.status.success(), "{}", text(&o));
+    // The cache (5,000) is cut into 2,000 + 2,000 + 1,000; the two full pieces take a new folder each (p0 holds
+    // 1,800 of parts), the wheel a third; .device keeps the last piece and the checksums, within 2,000.
+    assert!(!dir.join(".device/jax-cache-h200.tar.xz").exists());
+    for d in [".device-p1", ".device-p2", ".device-p3"] {
+        assert!(dir.join(d).is_dir(), "{d}: {}", text(&o));
+    }
+    assert!(!dir.join(".device-p4").exists(), "{}", text(&o));
+    assert!(dir.join(".device-p3/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl").is_file(), "{}", text(&o));
+    assert_eq!(folder_bytes(".device-p0"), 1_800);
+    for d in [".device-p0", ".device-p1", ".device-p2", ".device-p3", ".device"] {
+        assert!(folder_bytes(d) <= 2_000, "{d} holds {} bytes: {}", folder_bytes(d), text(&o));
+    }
+    assert!(
+        text(&o).contains("carry, one call each: .device-p0 .device-p1 .device-p2 .device-p3 then .device"),
+        "{}",
+        text(&o)
+    );
+    let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
+    assert!(joined.status.success(), "{}", text(&joined));
+    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), cache);
+
+    // repart: the wheel and the pieces come back into .device, the pieces' checksum stays, the parts rejoin.
+    let o = run(&["repart"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(std::fs::read(dir.join(".device/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl")).unwrap(), wheel);
+    let sums = std::fs::read_to_string(dir.join(".device/parts.sha256")).unwrap();
+    assert!(sums.contains(" jax-cache-h200.tar.xz\n") && sums.contains(" core.tar.xz\n"), "{sums}");
+    for (name, prefix, want) in [
+        ("core", "xzpart", &core),
+        ("extra", "extrapart", &extra),
+        ("jax-cache-h200", "jax-cache-h200.tar.xz.part", &cache),
+    ] {
+        let o = run(&["join", name, prefix, "joined"]);
+        assert!(o.status.success(), "{name}: {}", text(&o));
+        assert_eq!(&std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
+    }
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -1,4 +1,5 @@
-//! Finding run directories: every folder below the arguments that holds a `summary.json`.
+//! Finding run directories: every folder below the arguments that holds a `summary.json`, and every
+//! `TASK/METHOD/seedN` folder without one that holds evaluations (a run cut short; `summary::unfinished`).
 
 use crate::error::{ReportError, Result};
 use std::path::{Path, PathBuf};
@@ -31,8 +32,18 @@ pub fn find_runs<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PathBuf>> {
     Ok(runs)
 }
 
+/// A `seedN` folder with `policy/eval.jsonl` and no `summary.json`.
+pub fn is_unfinished_run(dir: &Path) -> bool {
+    let seed_folder = dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_prefix("seed"))
+        .is_some_and(|s| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit()));
+    seed_folder && !dir.join(SUMMARY).exists() && dir.join("policy").join("eval.jsonl").is_file()
+}
+
 fn walk(dir: &Path, runs: &mut Vec<PathBuf>) -> Result<()> {
-    if dir.join(SUMMARY).is_file() {
+    if dir.join(SUMMARY).is_file() || is_unfinished_run(dir) {
         // A run's own subfolders (pretrain/, policy/) hold no further runs.
         runs.push(dir.to_path_buf());
         return Ok(());

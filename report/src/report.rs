@@ -174,7 +174,9 @@ fn analyse(r: &Run, f: &Features, opts: &Options, plot_dir: &Path) -> anyhow::Re
                 points: y.iter().zip(&labels).map(|(p, &c)| (p[0] as f64, p[1] as f64, c)).collect(),
                 classes: ids.iter().map(|&t| f.task_name(t)).collect(),
             };
-            files = plots::save(&fig, &plot_dir.join(tsne_stem(r)))?;
+            // PNG only: the map's SVG is one element per point, about 90 KB a run, and every filed byte travels
+            // with each later GPU call.
+            files = vec![plots::save_png(&fig, &plot_dir.join(tsne_stem(r)))?];
             result.tsne_plot = Some(format!("plots/{}.png", tsne_stem(r)));
         }
     }

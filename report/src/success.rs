@@ -5,7 +5,8 @@ use crate::markdown::{pct, table, MISSING};
 use crate::scores::Metric;
 use crate::table::{Cell, GroupMean, Table};
 
-/// "82.0 ± 3.1" (std only with two or more seeds), "*" when some run had fewer evaluations than the metric needs.
+/// "82.0 ± 3.1" (std only with two or more seeds), "*" when some run had fewer evaluations than the metric needs,
+/// "‡" when some run was cut short.
 pub fn cell_text(cell: Option<Cell>) -> String {
     let Some(c) = cell else { return MISSING.into() };
     let mut s = pct(c.mean);
@@ -14,6 +15,9 @@ pub fn cell_text(cell: Option<Cell>) -> String {
     }
     if c.short {
         s += "*";
+    }
+    if c.unfinished {
+        s += "‡";
     }
     s
 }
@@ -50,7 +54,8 @@ pub fn section(t: &Table) -> String {
     let mut out = String::from("## Success rate (%)\n\n");
     out += "Cells: mean ± sample std over seeds of each run's number; group columns: mean over the group's tasks \
             (tasks weigh equally). `*`: some run had fewer evaluations than the metric averages over (mean of \
-            those there are). `†`: some of the group's tasks have no result for this method. `—`: no result.\n\n";
+            those there are). `‡`: some run was cut short before its last evaluation (no `summary.json`; its \
+            evaluations so far). `†`: some of the group's tasks have no result for this method. `—`: no result.\n\n";
     for metric in Metric::ALL {
         out += &format!("### {}\n\n{}\n", capitalise(metric.title()), metric_table(t, metric));
     }
@@ -66,7 +71,11 @@ pub fn runs_section(t: &Table) -> String {
         .map(|r| {
             let mut row = vec![r.task.clone(), r.method.clone(), r.seed.to_string()];
             match &r.scores {
-                Some(s) => row.extend([s.evaluations.to_string(), pct(s.best), pct(s.top3), pct(s.top5)]),
+                Some(s) => {
+                    let n =
+                        if r.finished { s.evaluations.to_string() } else { format!("{} (unfinished)", s.evaluations) };
+                    row.extend([n, pct(s.best), pct(s.top3), pct(s.top5)])
+                }
                 None => row.extend(["0".into(), MISSING.into(), MISSING.into(), MISSING.into()]),
             }
             row.push(format!("`{}`", r.dir.display()));

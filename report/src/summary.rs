@@ -66,6 +66,9 @@ pub struct Summary {
     pub pretraining: Option<String>,
     /// Stage name and seconds, in the pipeline's order (see `stage_order`).
     pub stages: Vec<(String, f64)>,
+    /// False for a run cut short before it wrote `summary.json` (a machine taken back, a budget spent): its
+    /// identity comes from its path, `TASK/METHOD/seedN`, and its evaluations are those it finished.
+    pub finished: bool,
 }
 
 /// Known pipeline stages first, in the order they run; others after them, alphabetically.
@@ -119,7 +122,26 @@ fn parse(path: &Path, value: &Value) -> Result<Summary> {
         Some(v) => return Err(bad(format!("`stages` must be an object of seconds, found `{v}`"))),
     }
     stages.sort_by(|a, b| stage_order(&a.0).cmp(&stage_order(&b.0)));
-    Ok(Summary { task, difficulty, method, seed, pretraining, stages })
+    Ok(Summary { task, difficulty, method, seed, pretraining, stages, finished: true })
+}
+
+/// The summary of an unfinished run at `dir` (`TASK/METHOD/seedN`, no `summary.json`): task, method and seed
+/// from the path, the difficulty from the task registry.
+pub fn unfinished(dir: &Path) -> Result<Summary> {
+    let bad = |msg: String| ReportError::bad_file(dir, msg);
+    let name = |p: Option<&Path>| p.and_then(Path::file_name).map(|n| n.to_string_lossy().into_owned());
+    let seed = name(Some(dir))
+        .and_then(|n| n.strip_prefix("seed").and_then(|s| s.parse::<u64>().ok()))
+        .ok_or_else(|| bad("an unfinished run's folder is named seedN".into()))?;
+    let method = name(dir.parent()).ok_or_else(|| bad("an unfinished run sits in METHOD/seedN".into()))?;
+    let task = name(dir.parent().and_then(Path::parent))
+        .ok_or_else(|| bad("an unfinished run sits in TASK/METHOD/seedN".into()))?;
+    let registered = afro_tasks::find_simulated(&task).map_err(|e| bad(format!("unfinished run: {e}")))?.difficulty();
+    let difficulty = Difficulty::ALL
+        .into_iter()
+        .find(|d| d.of_tasks() == Some(registered))
+        .ok_or_else(|| bad(format!("no report group for {task}'s difficulty")))?;
+    Ok(Summary { task, difficulty, method, seed, pretraining: None, stages: Vec::new(), finished: false })
 }
 
 #[cfg(test)]
@@ -149,5 +171,17 @@ mod tests {
         assert_eq!(names, ["demos", "policy", "zz"]);
         let v: Value = serde_json::from_str(r#"{"task": "push", "difficulty": "Hard", "method": "dp3"}"#).unwrap();
         assert_eq!(parse(Path::new("s.json"), &v).unwrap_err().to_string(), "s.json: missing `seed`");
+    }
+
+    #[test]
+    fn an_unfinished_runs_identity_comes_from_its_path_and_the_task_registry() {
+        let s = unfinished(Path::new("runs/sweep/random-frozen/seed1")).unwrap();
+        assert_eq!((s.task.as_str(), s.method.as_str(), s.seed, s.finished), ("sweep", "random-frozen", 1, false));
+        assert_eq!(s.difficulty, Difficulty::Medium, "sweep is one of the paper's Medium tasks");
+        assert_eq!(unfinished(Path::new("x/stick-pull/dp3/seed0")).unwrap().difficulty, Difficulty::VeryHard);
+        let e = unfinished(Path::new("runs/sweep/dp3/last")).unwrap_err().to_string();
+        assert!(e.contains("seedN"), "{e}");
+        let e = unfinished(Path::new("runs/no-such-task/dp3/seed0")).unwrap_err().to_string();
+        assert!(e.contains("no-such-task"), "{e}");
     }
 }

@@ -15,6 +15,8 @@ pub struct RunScore {
     pub seed: u64,
     /// `None` when the run has no evaluation yet.
     pub scores: Option<Scores>,
+    /// False for a run cut short (no `summary.json`): its scores are over the evaluations it finished.
+    pub finished: bool,
     pub dir: PathBuf,
 }
 
@@ -32,6 +34,8 @@ pub struct Cell {
     pub seeds: usize,
     /// Some run had fewer evaluations than the metric averages over.
     pub short: bool,
+    /// Some run was cut short before its last evaluation.
+    pub unfinished: bool,
 }
 
 /// A mean over a group's task cells, and how many of the group's tasks it covers.
@@ -125,6 +129,7 @@ impl Table {
                 method: r.summary.method.clone(),
                 seed: r.summary.seed,
                 scores: Scores::of(&r.success_rates()),
+                finished: r.summary.finished,
                 dir: r.dir.clone(),
             })
             .collect();
@@ -133,15 +138,18 @@ impl Table {
     }
 
     pub fn cell(&self, method: &str, task: &str, metric: Metric) -> Option<Cell> {
-        let scored: Vec<&Scores> = self
-            .runs
-            .iter()
-            .filter(|r| r.method == method && r.task == task)
-            .filter_map(|r| r.scores.as_ref())
-            .collect();
+        let runs: Vec<&RunScore> =
+            self.runs.iter().filter(|r| r.method == method && r.task == task && r.scores.is_some()).collect();
+        let scored: Vec<&Scores> = runs.iter().filter_map(|r| r.scores.as_ref()).collect();
         let values: Vec<f64> = scored.iter().map(|s| metric.of(s)).collect();
         let (mean, std) = mean_std(&values)?;
-        Some(Cell { mean, std, seeds: values.len(), short: scored.iter().any(|s| s.short_of(metric)) })
+        Some(Cell {
+            mean,
+            std,
+            seeds: values.len(),
+            short: scored.iter().any(|s| s.short_of(metric)),
+            unfinished: runs.iter().any(|r| !r.finished),
+        })
     }
 
     /// The groups that have at least one task column; MetaWorld only when Adroit is there too (else it

@@ -71,6 +71,7 @@ mod tests {
                 seed,
                 pretraining,
                 stages: stages.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
+                finished: true,
             },
             evals: vec![],
             pretrain: None,

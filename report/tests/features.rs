@@ -56,9 +56,10 @@ fn probe_and_tsne_of_a_runs_features() {
         "{}",
         report.markdown
     );
-    for ext in ["png", "svg"] {
-        assert_plot(&out.join(format!("plots/tsne_dial-turn_afro_seed0.{ext}")));
-    }
+    assert_plot(&out.join("plots/tsne_dial-turn_afro_seed0.png"));
+    // The map as PNG only: its SVG would be one element per point.
+    assert!(!out.join("plots/tsne_dial-turn_afro_seed0.svg").exists());
+    assert!(report.files.iter().all(|f| !f.to_string_lossy().ends_with("tsne_dial-turn_afro_seed0.svg")));
 }
 
 #[test]

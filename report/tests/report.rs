@@ -133,6 +133,43 @@ fn a_run_without_evaluations_shows_dashes() {
     assert!(report.csv.ends_with("dial-turn,Easy,pointmae,0,,,,0\n"));
 }
 
+/// A run cut short before it wrote `summary.json` (a GPU machine taken back) is reported from its path and the
+/// evaluations it finished, marked as unfinished; a finished run beside it is reported as before.
+#[test]
+fn a_run_cut_short_is_reported_from_its_evaluations_and_marked() {
+    let tmp = tempfile::tempdir().unwrap();
+    write_run(
+        tmp.path(),
+        &RunSpec { task: "sweep", difficulty: "Medium", method: "dp3", evals: &[0.1, 0.12], ..Default::default() },
+    );
+    let cut = write_run(
+        tmp.path(),
+        &RunSpec {
+            task: "sweep",
+            difficulty: "Medium",
+            method: "random-frozen",
+            seed: 1,
+            evals: &[0.18, 0.1, 0.42, 0.7],
+            ..Default::default()
+        },
+    );
+    std::fs::remove_file(cut.join("summary.json")).unwrap();
+    // A folder of demos beside them is no run (no seedN folder with evaluations).
+    std::fs::create_dir_all(tmp.path().join("demos")).unwrap();
+    let runs = load_runs(&[tmp.path()]).unwrap();
+    assert_eq!(runs.len(), 2);
+    let s = &runs.iter().find(|r| r.summary.method == "random-frozen").unwrap().summary;
+    assert_eq!((s.task.as_str(), s.seed, s.finished), ("sweep", 1, false));
+    let report = write(&runs, &tmp.path().join("out"), &Options { plots: false, ..Default::default() }).unwrap();
+    let md = &report.markdown;
+    // Best 70; top-3 (70 + 42 + 18) / 3 = 43.3; top-5 over the four there are, (70 + 42 + 18 + 10) / 4 = 35.0.
+    assert!(md.contains("| sweep | random-frozen | 1 | 4 (unfinished) | 70.0 | 43.3 | 35.0 |"), "{md}");
+    assert!(md.contains("| sweep | dp3 | 0 | 2 | 12.0 | 11.0 | 11.0 |"), "{md}");
+    assert!(md.contains("| random-frozen | 70.0‡ |"), "{md}");
+    assert!(md.contains("| dp3 | 12.0 |"), "{md}");
+    assert!(report.csv.contains("sweep,Medium,random-frozen,1,0.700000,0.433333,0.350000,4\n"), "{}", report.csv);
+}
+
 /// Filed results keep their training logs gzipped (`metrics.jsonl.gz`, scripts/gpu-results.sh): a run loads the
 /// same curves from them as from the plain logs a run writes.
 #[test]

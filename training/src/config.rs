@@ -752,6 +752,26 @@ mod tests {
     }
 
     #[test]
+    fn the_object_visible_config_is_the_paper_protocol_with_its_two_switches() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/object-visible.toml");
+        let r = RunConfig::load(&path, &[]).unwrap();
+        let paper = RunConfig::load(&path.with_file_name("paper.toml"), &[]).unwrap();
+        assert!(!r.demos.table_in_cloud && paper.demos.table_in_cloud);
+        assert_eq!((r.policy.feature_init, paper.policy.feature_init), (FeatureInit::Standardize, FeatureInit::None));
+        assert_eq!(r.methods, ["afro", "dp3", "random-frozen"]);
+        // Everything else is the paper protocol's: with the two switches set back, the configs agree.
+        let back = RunConfig::load(
+            &path,
+            &["demos.table_in_cloud=true".into(), "policy.feature_init=\"none\"".into(), "out=\"runs/paper\"".into()],
+        )
+        .unwrap();
+        assert_eq!(toml::to_string(&back.demos).unwrap(), toml::to_string(&paper.demos).unwrap());
+        assert_eq!(toml::to_string(&back.pretrain).unwrap(), toml::to_string(&paper.pretrain).unwrap());
+        assert_eq!(toml::to_string(&back.policy).unwrap(), toml::to_string(&paper.policy).unwrap());
+        assert_eq!((back.tasks, back.seeds, back.out), (paper.tasks, paper.seeds, paper.out));
+    }
+
+    #[test]
     fn the_policy_average_is_off_unless_asked_and_checked_when_on() {
         let off = RunConfig::parse("", &[]).unwrap();
         assert!(!off.policy.ema.enabled);

@@ -1,4 +1,4 @@
-//! Plots as PNG and SVG with `plotters`. Text uses the DejaVu Sans embedded in the binary (ab_glyph), so
+//! Plots as PNG and SVG (t-SNE maps as PNG only) with `plotters`. Text uses the DejaVu Sans embedded in the binary (ab_glyph), so
 //! nothing depends on the machine's fonts.
 
 pub mod curves;
@@ -53,9 +53,22 @@ fn register_font() {
 
 /// Writes `<stem>.png` and `<stem>.svg`; returns both paths.
 pub fn save(fig: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let png = save_png(fig, stem)?;
+    let svg = PathBuf::from(format!("{}.svg", stem.display()));
+    {
+        let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        fig.draw(&root)?;
+        root.present().map_err(err)?;
+    }
+    Ok(vec![png, svg])
+}
+
+/// Writes `<stem>.png` alone, for pictures whose SVG would only be heavier (a scatter of every frame is one SVG
+/// element per point); returns its path.
+pub fn save_png(fig: &impl Figure, stem: &Path) -> anyhow::Result<PathBuf> {
     register_font();
     let png = PathBuf::from(format!("{}.png", stem.display()));
-    let svg = PathBuf::from(format!("{}.svg", stem.display()));
     let (width, height) = fig.size();
     let mut pixels = vec![0u8; 3 * width as usize * height as usize];
     {
@@ -65,13 +78,7 @@ pub fn save(fig: &impl Figure, stem: &Path) -> anyhow::Result<Vec<PathBuf>> {
         root.present().map_err(err)?;
     }
     write_png(&png, &pixels, width, height)?;
-    {
-        let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
-        fig.draw(&root)?;
-        root.present().map_err(err)?;
-    }
-    Ok(vec![png, svg])
+    Ok(png)
 }
 
 /// RGB pixels as a PNG at zlib's best level with a filter chosen per row: about a third of the bytes of
