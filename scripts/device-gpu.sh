@@ -100,8 +100,11 @@ place_parts() {
   rm -f "$stage"/xzpart* "$stage"/extrapart*
   split -b "$budget" -d "$stage/core.tar.xz" "$stage/xzpart"
   split -b "$budget" -d "$stage/extra.tar.xz" "$stage/extrapart"
-  # Files `fit` moved out of .device go back there before the part folders are made anew.
-  find .device-p[0-9]* -maxdepth 1 -type f ! -name 'xzpart*' ! -name 'extrapart*' -exec mv -t .device {} + 2>/dev/null
+  # Files `fit` moved out of .device go back there before the part folders are made anew (a newer file of the
+  # same name already in .device wins).
+  if compgen -G '.device-p[0-9]*' > /dev/null; then
+    find .device-p[0-9]* -maxdepth 1 -type f ! -name 'xzpart*' ! -name 'extrapart*' -exec mv -n -t .device {} +
+  fi
   rm -rf .device-p[0-9]*
   local -a room=()
   while read -r size part; do
@@ -200,13 +203,22 @@ case $what in
     budget=$(call_room)
     while [ "$(folder_bytes .device)" -gt "$budget" ]; do
       line=$(find .device -maxdepth 1 -type f ! -name parts.sha256 -printf '%s %p\n' | sort -rn | head -1)
-      [ -n "$line" ] || { echo ".device/parts.sha256 alone is over a call's room ($budget bytes)" >&2; exit 1; }
+      [ -n "$line" ] || { echo "what fit leaves in .device (parts.sha256, experts/: $(folder_bytes .device) bytes) is over a call's room ($budget bytes)" >&2; exit 1; }
       size=${line%% *} file=${line#* }
+      base=$(basename "$file")
       if [ "$size" -gt "$budget" ]; then
-        # Larger than a call (an XLA cache): cut in pieces, its checksum beside the parts' so setup checks the join.
-        (cd .device && sha256sum "$(basename "$file")") >> .device/parts.sha256
+        # Larger than a call (an XLA cache): cut in pieces, its checksum beside the parts' so setup checks the
+        # join. Setup joins archives (NAME.tar.xz) only; an earlier cut of the same name is replaced.
+        case $base in
+          *.part[0-9]*|*.tar.xz.part*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
+          *.tar.xz) ;;
+          *) echo "$base ($size bytes) is over a call's room ($budget bytes) and only .tar.xz archives are cut" >&2; exit 1 ;;
+        esac
+        sed -i "/  $base\$/d" .device/parts.sha256
+        find .device .device-p[0-9]* -maxdepth 1 -name "$base.part*" -delete 2>/dev/null || true
+        (cd .device && sha256sum "$base") >> .device/parts.sha256
         split -b "$budget" -d "$file" "$file.part" && rm "$file"
-        echo "cut $(basename "$file") ($size bytes) in pieces of $budget"
+        echo "cut $base ($size bytes) in pieces of $budget"
         continue
       fi
       dest=
@@ -250,6 +262,8 @@ case $what in
     # Files `fit` cut in pieces (an XLA cache larger than a call), joined and checked into .device-joined/.
     rm -rf .device-joined && mkdir -p .device-joined
     { grep -v ' core.tar.xz$\| extra.tar.xz$' .device/parts.sha256 || true; } | while read -r _ name; do
+      # A whole copy carried beside old pieces is the newer one.
+      [ -n "$(device_files "$name")" ] && continue
       join_parts "${name%.tar.xz}" "$name.part" ".device-joined/$name" || rm -f ".device-joined/$name"
     done
     wheel=$(device_files 'afro-*.whl' | head -1)
@@ -270,8 +284,8 @@ case $what in
       [ -f "$t" ] && mkdir -p .device-experts && tar -C .device-experts -xf "$t" && echo "resuming from $t"
     done
     # brax's PPO imports ml_collections, which the device's Python lacks (pure Python; its PyYAML is there).
-    for w in .device/ml_collections-*.whl; do [ -f "$w" ] && python3 -m pip install -q --no-deps --no-index --target "$SITE" "$w"; done
-    python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" .device/[Pp][Yy][Yy][Aa][Mm][Ll]-*.whl
+    for w in $(device_files 'ml_collections-*.whl'); do python3 -m pip install -q --no-deps --no-index --target "$SITE" "$w"; done
+    python3 -c "import yaml" 2>/dev/null || python3 -m pip install -q --no-deps --no-index --target "$SITE" $(device_files '[Pp][Yy][Yy][Aa][Mm][Ll]-*.whl')
     python3 -c "import brax.training.agents.ppo.train" && echo "brax ppo: ok"
     nvidia-smi --query-gpu=name,memory.total --format=csv
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
@@ -314,11 +328,13 @@ PY
     wheel=$(device_files 'afro-*.whl' | head -1)
     [ -n "$wheel" ] || { echo "no afro wheel in .device or a part folder (maturin build, then fit)" >&2; exit 1; }
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade "$wheel"
+    recording=$(device_files blocks.mcap | head -1)
+    [ -n "$recording" ] || { echo "no blocks.mcap in .device or a part folder (afro ingest depth; fit does not cut it)" >&2; exit 1; }
     {
       nvidia-smi --query-gpu=name,memory.total --format=csv
       python3 -m afro bench models --encoder pointnet --points 1024 --windows 32 --pairs 8 --iters 10
       python3 -m afro bench models --encoder point-transformer --points 1024 --windows 32 --pairs 8 --iters 10
-      python3 -m afro run configs/real-world.toml --quiet -s datasets.recording=\"$PWD/.device/blocks.mcap\" \
+      python3 -m afro run configs/real-world.toml --quiet -s datasets.recording=\"$PWD/$recording\" \
         -s out=\"$PWD/.device-runs\" -s pretrain.epochs="${EPOCHS:-3}" -s pretrain.batch=32
       tail -n 3 .device-runs/recording/pretrain-afro/seed0/metrics.jsonl
     } 2>&1 | tee "$OUT/realworld-gpu.txt"

@@ -30,8 +30,11 @@ file_unfinished() {
   fi
   echo "$machine" > "$dest/machine.txt"
   echo "$n: unfinished, $(find "$dest" -name eval.jsonl -exec cat {} + | grep -c '"epoch"') evaluations filed"
-  # `afro report` reads a run without summary.json from its path and marks it unfinished.
-  "${AFRO:-target/release/afro}" report "$dest" --out "$dest" 2>&1 | tail -3 | sed "s/^/$n: /"
+  # `afro report --unfinished` reads a run without summary.json from its path and marks it unfinished; a variant
+  # cut before its first evaluation has nothing to report.
+  if compgen -G "$dest/*/*/seed*/policy/eval.jsonl" > /dev/null; then
+    "${AFRO:-target/release/afro}" report "$dest" --out "$dest" --unfinished 2>&1 | tail -3 | sed "s/^/$n: /"
+  fi
 }
 for n in $names; do
   [ -d "$tmp/$n" ] || { echo "$n: nothing came back"; continue; }
@@ -60,10 +63,10 @@ for n in names:
     report = docs / n / "report.csv"
     if not report.is_file():
         continue
-    finished = any((docs / n).glob("*/*/seed*/summary.json"))
     for r in csv.DictReader(report.open()):
         if not r["best"]:
             continue  # a run with no evaluation
+        finished = (docs / n / r["task"] / r["method"] / f"seed{r['seed']}" / "summary.json").is_file()
         count = int(r["evaluations"])
         top = [f"{100 * float(r[key]):.1f}{'*' if count < k else ''}" for key, k in (("top3", 3), ("top5", 5))]
         rows.append(f"| {n} | `{settings.get(n, '')}` | {r['method']} | {count}{'' if finished else ' (unfinished)'} | "

@@ -342,8 +342,14 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
     let policy = archive.join("cut/dial-turn/dp3/seed0/policy");
     std::fs::create_dir_all(&policy).unwrap();
     std::fs::create_dir_all(archive.join("cut/demos")).unwrap();
-    std::fs::write(archive.join("variants.txt"), "# comment\ncut -s policy.epochs=100\ngone -s policy.epochs=5\n")
-        .unwrap();
+    std::fs::write(
+        archive.join("variants.txt"),
+        "# comment\ncut -s policy.epochs=100\ngone -s policy.epochs=5\nearly -s policy.epochs=7\n",
+    )
+    .unwrap();
+    // `early` was taken back during its demos: no evaluation to report, and the others are filed all the same.
+    std::fs::create_dir_all(archive.join("early/demos")).unwrap();
+    std::fs::write(archive.join("early/run.toml"), "tasks = [\"dial-turn\"]\n").unwrap();
     std::fs::write(archive.join("cut/run.toml"), "tasks = [\"dial-turn\"]\n").unwrap();
     std::fs::write(archive.join("cut/demos/dial-turn.json"), "{}").unwrap();
     let evals: String = [(10, 0.1), (20, 0.5), (30, 0.3)]
@@ -367,6 +373,7 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("cut: unfinished, 3 evaluations filed"), "{}", text(&o));
     assert!(text(&o).contains("gone: nothing came back"), "{}", text(&o));
+    assert!(text(&o).contains("early: unfinished, 0 evaluations filed"), "{}", text(&o));
     let filed = docs.join("cut/dial-turn/dp3/seed0/policy");
     assert_eq!(std::fs::read_to_string(filed.join("eval.jsonl")).unwrap(), evals);
     assert!(filed.join("metrics.jsonl.gz").is_file() && !filed.join("metrics.jsonl").exists());
@@ -383,7 +390,7 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
     assert!(table.contains("| cut | `-s policy.epochs=100` | dp3 | 3 (unfinished) | 50 | 30.0 | 30.0* |"), "{table}");
     let report = std::fs::read_to_string(docs.join("cut/report.md")).unwrap();
     assert!(report.contains("| dial-turn | dp3 | 0 | 3 (unfinished) | 50.0 | 30.0 | 30.0 |"), "{report}");
-    assert!(!table.contains("| gone |"), "{table}");
+    assert!(!table.contains("| gone |") && !table.contains("| early |"), "{table}");
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -590,6 +597,25 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
     assert!(joined.status.success(), "{}", text(&joined));
     assert_eq!(std::fs::read(dir.join("joined")).unwrap(), cache);
+    // A newer cache of the same name cut again replaces the old pieces and their checksum.
+    let newer = bytes(4_500, 5);
+    std::fs::write(dir.join(".device/jax-cache-h200.tar.xz"), &newer).unwrap();
+    let o = run(&["fit"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let sums = std::fs::read_to_string(dir.join(".device/parts.sha256")).unwrap();
+    assert_eq!(sums.matches(" jax-cache-h200.tar.xz\n").count(), 1, "{sums}");
+    let pieces: Vec<PathBuf> =
+        walk(&dir).into_iter().filter(|p| p.to_string_lossy().contains("jax-cache-h200.tar.xz.part")).collect();
+    assert_eq!(pieces.len(), 3, "{pieces:?}");
+    let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
+    assert!(joined.status.success(), "{}", text(&joined));
+    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), newer);
+    // Only archives are cut: a larger file of another kind is named, not cut.
+    std::fs::write(dir.join(".device/blocks.mcap"), bytes(2_100, 6)).unwrap();
+    let o = run(&["fit"]);
+    assert!(!o.status.success() && text(&o).contains("blocks.mcap (2100 bytes)"), "{}", text(&o));
+    std::fs::remove_file(dir.join(".device/blocks.mcap")).unwrap();
+    let cache = newer;
 
     // repart: the wheel and the pieces come back into .device, the pieces' checksum stays, the parts rejoin.
     let o = run(&["repart"]);

@@ -1,6 +1,6 @@
 //! `afro report RUN_DIR... [--out DIR]`.
 
-use crate::report::{load_runs, write, Options};
+use crate::report::{load_runs, load_runs_with_unfinished, write, Options};
 use crate::tsne::TsneOptions;
 use std::path::PathBuf;
 
@@ -9,6 +9,10 @@ pub struct Args {
     /// Run directories, or folders below which every summary.json is a run.
     #[arg(required = true)]
     pub runs: Vec<PathBuf>,
+    /// Also the runs cut short before their summary.json: every TASK/METHOD/seedN folder with
+    /// policy/eval.jsonl, named from its path and marked unfinished.
+    #[arg(long)]
+    pub unfinished: bool,
     /// Where report.md, report.csv and plots/ go (default: <first RUN_DIR>/report).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -39,7 +43,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let dir = if first.is_file() { first.parent().unwrap_or(first.as_path()) } else { first.as_path() };
         dir.join("report")
     });
-    let runs = load_runs(&args.runs)?;
+    let runs = if args.unfinished { load_runs_with_unfinished(&args.runs)? } else { load_runs(&args.runs)? };
     let opts = Options {
         ridge_lambda: args.ridge_lambda,
         test_every: args.test_every,

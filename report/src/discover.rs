@@ -1,13 +1,15 @@
-//! Finding run directories: every folder below the arguments that holds a `summary.json`, and every
-//! `TASK/METHOD/seedN` folder without one that holds evaluations (a run cut short; `summary::unfinished`).
+//! Finding run directories: every folder below the arguments that holds a `summary.json`, and, when asked
+//! (`afro report --unfinished`), every `TASK/METHOD/seedN` folder without one that holds evaluations (a run cut
+//! short; `summary::unfinished`). Off by default: a results folder may keep cut attempts beside their reruns.
 
 use crate::error::{ReportError, Result};
 use std::path::{Path, PathBuf};
 
 pub const SUMMARY: &str = "summary.json";
 
-/// Run directories under `paths` (each a run dir, a folder of them, or a summary.json), sorted, without repeats.
-pub fn find_runs<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PathBuf>> {
+/// Run directories under `paths` (each a run dir, a folder of them, or a summary.json), sorted, without repeats;
+/// with `unfinished`, runs cut short too.
+pub fn find_runs<P: AsRef<Path>>(paths: &[P], unfinished: bool) -> Result<Vec<PathBuf>> {
     let mut runs = Vec::new();
     for p in paths {
         let p = p.as_ref();
@@ -21,7 +23,7 @@ pub fn find_runs<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<PathBuf>> {
             }
             return Err(ReportError::bad_file(p, "expected a run directory (or its summary.json)"));
         }
-        walk(p, &mut runs)?;
+        walk(p, unfinished, &mut runs)?;
     }
     runs.sort();
     runs.dedup();
@@ -42,8 +44,8 @@ pub fn is_unfinished_run(dir: &Path) -> bool {
     seed_folder && !dir.join(SUMMARY).exists() && dir.join("policy").join("eval.jsonl").is_file()
 }
 
-fn walk(dir: &Path, runs: &mut Vec<PathBuf>) -> Result<()> {
-    if dir.join(SUMMARY).is_file() || is_unfinished_run(dir) {
+fn walk(dir: &Path, unfinished: bool, runs: &mut Vec<PathBuf>) -> Result<()> {
+    if dir.join(SUMMARY).is_file() || (unfinished && is_unfinished_run(dir)) {
         // A run's own subfolders (pretrain/, policy/) hold no further runs.
         runs.push(dir.to_path_buf());
         return Ok(());
@@ -54,7 +56,7 @@ fn walk(dir: &Path, runs: &mut Vec<PathBuf>) -> Result<()> {
         // Symlinked folders are not followed, so a link back up cannot loop.
         let kind = entry.file_type().map_err(|e| ReportError::io(entry.path(), e))?;
         if kind.is_dir() {
-            walk(&entry.path(), runs)?;
+            walk(&entry.path(), unfinished, runs)?;
         }
     }
     Ok(())

@@ -24,7 +24,7 @@ pub mod walltime;
 
 pub use error::ReportError;
 pub use features::Features;
-pub use report::{load_runs, write, FeatureResult, Options, Report};
+pub use report::{load_runs, load_runs_with_unfinished, write, FeatureResult, Options, Report};
 pub use run::{Eval, MetricRow, Run};
 pub use scores::{Metric, Scores};
 pub use summary::{Difficulty, Summary};

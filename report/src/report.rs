@@ -60,7 +60,12 @@ pub struct Report {
 
 /// Every run below `paths`, loaded.
 pub fn load_runs<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<Run>, ReportError> {
-    find_runs(paths)?.iter().map(|d| Run::load(d)).collect()
+    find_runs(paths, false)?.iter().map(|d| Run::load(d)).collect()
+}
+
+/// `load_runs`, and the runs cut short before their `summary.json` (`afro report --unfinished`).
+pub fn load_runs_with_unfinished<P: AsRef<Path>>(paths: &[P]) -> Result<Vec<Run>, ReportError> {
+    find_runs(paths, true)?.iter().map(|d| Run::load(d)).collect()
 }
 
 pub fn write(runs: &[Run], out: &Path, opts: &Options) -> anyhow::Result<Report> {

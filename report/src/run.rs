@@ -39,11 +39,10 @@ pub struct Run {
 
 impl Run {
     pub fn load(dir: &Path) -> Result<Run> {
-        let summary_path = dir.join(crate::discover::SUMMARY);
-        let summary = if !summary_path.exists() && crate::discover::is_unfinished_run(dir) {
+        let summary = if crate::discover::is_unfinished_run(dir) {
             summary::unfinished(dir)?
         } else {
-            summary::read(&summary_path)?
+            summary::read(&dir.join(crate::discover::SUMMARY))?
         };
         let eval_path = dir.join("policy").join("eval.jsonl");
         let evals = if eval_path.is_file() { read_evals(&eval_path)? } else { Vec::new() };

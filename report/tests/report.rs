@@ -2,7 +2,7 @@
 
 mod common;
 
-use afro_report::{load_runs, write, Metric, Options};
+use afro_report::{load_runs, load_runs_with_unfinished, write, Metric, Options};
 use common::{assert_plot, scratch, write_run, RunSpec};
 use std::path::Path;
 
@@ -156,7 +156,9 @@ fn a_run_cut_short_is_reported_from_its_evaluations_and_marked() {
     std::fs::remove_file(cut.join("summary.json")).unwrap();
     // A folder of demos beside them is no run (no seedN folder with evaluations).
     std::fs::create_dir_all(tmp.path().join("demos")).unwrap();
-    let runs = load_runs(&[tmp.path()]).unwrap();
+    // Left out unless asked for: a results folder may keep a cut attempt beside its rerun.
+    assert_eq!(load_runs(&[tmp.path()]).unwrap().len(), 1);
+    let runs = load_runs_with_unfinished(&[tmp.path()]).unwrap();
     assert_eq!(runs.len(), 2);
     let s = &runs.iter().find(|r| r.summary.method == "random-frozen").unwrap().summary;
     assert_eq!((s.task.as_str(), s.seed, s.finished), ("sweep", 1, false));

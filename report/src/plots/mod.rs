@@ -1,5 +1,5 @@
-//! Plots as PNG and SVG (t-SNE maps as PNG only) with `plotters`. Text uses the DejaVu Sans embedded in the binary (ab_glyph), so
-//! nothing depends on the machine's fonts.
+//! Plots as PNG and SVG (t-SNE maps as PNG only) with `plotters`. Text uses the DejaVu Sans embedded in the
+//! binary (ab_glyph), so nothing depends on the machine's fonts.
 
 pub mod curves;
 pub mod lines;
