@@ -106,6 +106,15 @@ place_parts() {
     find .device-p[0-9]* -maxdepth 1 -type f ! -name 'xzpart*' ! -name 'extrapart*' -exec mv -n -t .device {} +
   fi
   rm -rf .device-p[0-9]*
+  # Pieces of a file `fit` cut are joined back into it (fit cuts it anew for the tree as it is now).
+  local name
+  for name in $(awk '$2 != "core.tar.xz" && $2 != "extra.tar.xz" {print $2}' .device/parts.sha256); do
+    compgen -G ".device/$name.part*" > /dev/null || continue
+    if [ -e ".device/$name" ]; then rm -f ".device/$name".part*; else
+      find .device -maxdepth 1 -name "$name.part*" | sort | xargs cat > ".device/$name" && rm -f ".device/$name".part*
+    fi
+    sed -i "/  $name\$/d" .device/parts.sha256
+  done
   local -a room=()
   while read -r size part; do
     placed=
@@ -131,8 +140,9 @@ sys.exit(0 if any(k.startswith("params/online.") for k in json.loads(f.read(n)))
 join_parts() {
   local name=$1 prefix=$2 out=$3 want
   find .device .device-p* -name "$prefix*" -printf '%f %p\n' 2>/dev/null | sort | cut -d' ' -f2 | xargs -r cat > "$out"
-  want=$(grep " $name.tar.xz\$" .device/parts.sha256 2>/dev/null | cut -d' ' -f1)
-  [ -n "$want" ] || { echo "no checksum of $name.tar.xz in .device/parts.sha256 (run pack)" >&2; return 1; }
+  # NAME is the archive's name without .tar.xz (core, extra) or a file's whole name (what fit cut).
+  want=$(awk -v n="$name" '$2 == n || $2 == n ".tar.xz" {print $1}' .device/parts.sha256 2>/dev/null | head -1)
+  [ -n "$want" ] || { echo "no checksum of $name(.tar.xz) in .device/parts.sha256 (run pack)" >&2; return 1; }
   [ "$(sha256sum < "$out" | cut -d' ' -f1)" = "$want" ] && return 0
   echo "the $name archive's parts ($(find .device-p* -name "$prefix*" -printf '%f ' 2>/dev/null)) do not match" \
     ".device/parts.sha256: carry every .device-p* folder of one pack" >&2
@@ -207,12 +217,10 @@ case $what in
       size=${line%% *} file=${line#* }
       base=$(basename "$file")
       if [ "$size" -gt "$budget" ]; then
-        # Larger than a call (an XLA cache): cut in pieces, its checksum beside the parts' so setup checks the
-        # join. Setup joins archives (NAME.tar.xz) only; an earlier cut of the same name is replaced.
+        # Larger than a call (an XLA cache, the wheel): cut in pieces, its checksum beside the parts' so setup
+        # checks the join; an earlier cut of the same name is replaced.
         case $base in
-          *.part[0-9]*|*.tar.xz.part*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
-          *.tar.xz) ;;
-          *) echo "$base ($size bytes) is over a call's room ($budget bytes) and only .tar.xz archives are cut" >&2; exit 1 ;;
+          *.part[0-9]*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
         esac
         sed -i "/  $base\$/d" .device/parts.sha256
         find .device .device-p[0-9]* -maxdepth 1 -name "$base.part*" -delete 2>/dev/null || true
@@ -264,7 +272,7 @@ case $what in
     { grep -v ' core.tar.xz$\| extra.tar.xz$' .device/parts.sha256 || true; } | while read -r _ name; do
       # A whole copy carried beside old pieces is the newer one.
       [ -n "$(device_files "$name")" ] && continue
-      join_parts "${name%.tar.xz}" "$name.part" ".device-joined/$name" || rm -f ".device-joined/$name"
+      join_parts "$name" "$name.part" ".device-joined/$name" || rm -f ".device-joined/$name"
     done
     wheel=$(device_files 'afro-*.whl' | head -1)
     [ -n "$wheel" ] || { echo "no afro wheel in .device or a part folder (maturin build, then fit)" >&2; exit 1; }
@@ -329,7 +337,7 @@ PY
     [ -n "$wheel" ] || { echo "no afro wheel in .device or a part folder (maturin build, then fit)" >&2; exit 1; }
     python3 -m pip install -q --no-deps --no-index --target "$SITE" --upgrade "$wheel"
     recording=$(device_files blocks.mcap | head -1)
-    [ -n "$recording" ] || { echo "no blocks.mcap in .device or a part folder (afro ingest depth; fit does not cut it)" >&2; exit 1; }
+    [ -n "$recording" ] || { echo "no whole blocks.mcap in .device or a part folder (afro ingest depth; realworld joins no pieces)" >&2; exit 1; }
     {
       nvidia-smi --query-gpu=name,memory.total --format=csv
       python3 -m afro bench models --encoder pointnet --points 1024 --windows 32 --pairs 8 --iters 10

@@ -495,25 +495,33 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
+/// `n` bytes that look random (xz archives do not compress further), different for each `salt`.
+fn noise(n: u32, salt: u32) -> Vec<u8> {
+    (0..n).map(|i| ((i ^ salt).wrapping_mul(2_654_435_761) >> 11) as u8).collect()
+}
+
+/// The core and extra archives as an earlier pack left them in `dir`: one part each in `.device-p0`, their
+/// checksums in `.device/parts.sha256`; returns the (removed) stage folder `repart` joins them into.
+fn packed_in_one_part(dir: &Path, core: &[u8], extra: &[u8]) -> PathBuf {
+    let stage = dir.join("stage");
+    std::fs::create_dir_all(&stage).unwrap();
+    std::fs::write(stage.join("core.tar.xz"), core).unwrap();
+    std::fs::write(stage.join("extra.tar.xz"), extra).unwrap();
+    record_checksums(dir, &stage, &["core.tar.xz", "extra.tar.xz"]);
+    std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
+    std::fs::write(dir.join(".device-p0/xzpart00"), core).unwrap();
+    std::fs::write(dir.join(".device-p0/extrapart00"), extra).unwrap();
+    std::fs::remove_dir_all(&stage).unwrap();
+    stage
+}
+
 /// `pack`/`repart` cut the archives into parts that each fit one call beside the working tree, spread over as
 /// few folders as first fit gives, and the parts join back into the archives, checked.
 #[test]
 fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
     let dir = common::scratch("campaign", "repart");
-    let bytes = |n: u32, salt: u32| -> Vec<u8> {
-        (0..n).map(|i| ((i ^ salt).wrapping_mul(2_654_435_761) >> 11) as u8).collect()
-    };
-    let (core, extra) = (bytes(3_000, 1), bytes(2_300, 2));
-    // The archives as an earlier pack left them: one part each, and their checksums.
-    let stage = dir.join("stage");
-    std::fs::create_dir_all(&stage).unwrap();
-    std::fs::write(stage.join("core.tar.xz"), &core).unwrap();
-    std::fs::write(stage.join("extra.tar.xz"), &extra).unwrap();
-    record_checksums(&dir, &stage, &["core.tar.xz", "extra.tar.xz"]);
-    std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
-    std::fs::write(dir.join(".device-p0/xzpart00"), &core).unwrap();
-    std::fs::write(dir.join(".device-p0/extrapart00"), &extra).unwrap();
-    std::fs::remove_dir_all(&stage).unwrap();
+    let (core, extra) = (noise(3_000, 1), noise(2_300, 2));
+    let stage = packed_in_one_part(&dir, &core, &extra);
     // A call of 2,500 bytes beside a tree of 500: parts of at most 2,000 bytes.
     let repart = |tree: &str| {
         let mut c = device_gpu(&dir, &["repart"]);
@@ -554,19 +562,8 @@ fn repart_cuts_the_archives_to_fit_a_call_beside_the_tree_and_they_join_back() {
 #[test]
 fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back() {
     let dir = common::scratch("campaign", "fit");
-    let bytes = |n: u32, salt: u32| -> Vec<u8> {
-        (0..n).map(|i| ((i ^ salt).wrapping_mul(2_654_435_761) >> 11) as u8).collect()
-    };
-    let (core, extra, wheel, cache) = (bytes(1_200, 1), bytes(600, 2), bytes(1_500, 3), bytes(5_000, 4));
-    let stage = dir.join("stage");
-    std::fs::create_dir_all(&stage).unwrap();
-    std::fs::write(stage.join("core.tar.xz"), &core).unwrap();
-    std::fs::write(stage.join("extra.tar.xz"), &extra).unwrap();
-    record_checksums(&dir, &stage, &["core.tar.xz", "extra.tar.xz"]);
-    std::fs::create_dir_all(dir.join(".device-p0")).unwrap();
-    std::fs::write(dir.join(".device-p0/xzpart00"), &core).unwrap();
-    std::fs::write(dir.join(".device-p0/extrapart00"), &extra).unwrap();
-    std::fs::remove_dir_all(&stage).unwrap();
+    let (core, extra, wheel, cache) = (noise(1_200, 1), noise(600, 2), noise(1_500, 3), noise(5_000, 4));
+    let stage = packed_in_one_part(&dir, &core, &extra);
     std::fs::write(dir.join(".device/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl"), &wheel).unwrap();
     std::fs::write(dir.join(".device/jax-cache-h200.tar.xz"), &cache).unwrap();
     // A call of 2,500 bytes beside a tree of 500: 2,000 bytes a folder.
@@ -598,7 +595,7 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     assert!(joined.status.success(), "{}", text(&joined));
     assert_eq!(std::fs::read(dir.join("joined")).unwrap(), cache);
     // A newer cache of the same name cut again replaces the old pieces and their checksum.
-    let newer = bytes(4_500, 5);
+    let newer = noise(4_500, 5);
     std::fs::write(dir.join(".device/jax-cache-h200.tar.xz"), &newer).unwrap();
     let o = run(&["fit"]);
     assert!(o.status.success(), "{}", text(&o));
@@ -610,24 +607,31 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
     assert!(joined.status.success(), "{}", text(&joined));
     assert_eq!(std::fs::read(dir.join("joined")).unwrap(), newer);
-    // Only archives are cut: a larger file of another kind is named, not cut.
-    std::fs::write(dir.join(".device/blocks.mcap"), bytes(2_100, 6)).unwrap();
+    // Any file is cut, an archive or not, and joins back by its whole name.
+    let recording = noise(2_100, 6);
+    std::fs::write(dir.join(".device/blocks.mcap"), &recording).unwrap();
     let o = run(&["fit"]);
-    assert!(!o.status.success() && text(&o).contains("blocks.mcap (2100 bytes)"), "{}", text(&o));
-    std::fs::remove_file(dir.join(".device/blocks.mcap")).unwrap();
+    assert!(o.status.success() && text(&o).contains("cut blocks.mcap (2100 bytes)"), "{}", text(&o));
+    let joined = run(&["join", "blocks.mcap", "blocks.mcap.part", "joined"]);
+    assert!(joined.status.success(), "{}", text(&joined));
+    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), recording);
     let cache = newer;
 
-    // repart: the wheel and the pieces come back into .device, the pieces' checksum stays, the parts rejoin.
+    // repart: what fit moved comes back into .device whole (the pieces joined, their checksums gone, for fit to
+    // cut anew), and the parts rejoin.
     let o = run(&["repart"]);
     assert!(o.status.success(), "{}", text(&o));
-    assert_eq!(std::fs::read(dir.join(".device/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl")).unwrap(), wheel);
-    let sums = std::fs::read_to_string(dir.join(".device/parts.sha256")).unwrap();
-    assert!(sums.contains(" jax-cache-h200.tar.xz\n") && sums.contains(" core.tar.xz\n"), "{sums}");
-    for (name, prefix, want) in [
-        ("core", "xzpart", &core),
-        ("extra", "extrapart", &extra),
-        ("jax-cache-h200", "jax-cache-h200.tar.xz.part", &cache),
+    for (name, want) in [
+        ("afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl", &wheel),
+        ("jax-cache-h200.tar.xz", &cache),
+        ("blocks.mcap", &recording),
     ] {
+        assert_eq!(&std::fs::read(dir.join(".device").join(name)).unwrap(), want, "{name}");
+    }
+    assert!(walk(&dir).iter().all(|p| !p.to_string_lossy().contains(".part0")), "{:?}", walk(&dir));
+    let sums = std::fs::read_to_string(dir.join(".device/parts.sha256")).unwrap();
+    assert_eq!(sums.lines().count(), 2, "{sums}");
+    for (name, prefix, want) in [("core", "xzpart", &core), ("extra", "extrapart", &extra)] {
         let o = run(&["join", name, prefix, "joined"]);
         assert!(o.status.success(), "{name}: {}", text(&o));
         assert_eq!(&std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
