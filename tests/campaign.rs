@@ -591,9 +591,12 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
         "{}",
         text(&o)
     );
-    let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
-    assert!(joined.status.success(), "{}", text(&joined));
-    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), cache);
+    let joins_to = |name: &str, prefix: &str, want: &[u8]| {
+        let o = run(&["join", name, prefix, "joined"]);
+        assert!(o.status.success(), "{name}: {}", text(&o));
+        assert_eq!(std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
+    };
+    joins_to("jax-cache-h200", "jax-cache-h200.tar.xz.part", &cache);
     // A newer cache of the same name cut again replaces the old pieces and their checksum.
     let newer = noise(4_500, 5);
     std::fs::write(dir.join(".device/jax-cache-h200.tar.xz"), &newer).unwrap();
@@ -604,17 +607,13 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     let pieces: Vec<PathBuf> =
         walk(&dir).into_iter().filter(|p| p.to_string_lossy().contains("jax-cache-h200.tar.xz.part")).collect();
     assert_eq!(pieces.len(), 3, "{pieces:?}");
-    let joined = run(&["join", "jax-cache-h200", "jax-cache-h200.tar.xz.part", "joined"]);
-    assert!(joined.status.success(), "{}", text(&joined));
-    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), newer);
+    joins_to("jax-cache-h200", "jax-cache-h200.tar.xz.part", &newer);
     // Any file is cut, an archive or not, and joins back by its whole name.
     let recording = noise(2_100, 6);
     std::fs::write(dir.join(".device/blocks.mcap"), &recording).unwrap();
     let o = run(&["fit"]);
     assert!(o.status.success() && text(&o).contains("cut blocks.mcap (2100 bytes)"), "{}", text(&o));
-    let joined = run(&["join", "blocks.mcap", "blocks.mcap.part", "joined"]);
-    assert!(joined.status.success(), "{}", text(&joined));
-    assert_eq!(std::fs::read(dir.join("joined")).unwrap(), recording);
+    joins_to("blocks.mcap", "blocks.mcap.part", &recording);
     let cache = newer;
 
     // repart: what fit moved comes back into .device whole (the pieces joined, their checksums gone, for fit to
@@ -631,10 +630,7 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     assert!(walk(&dir).iter().all(|p| !p.to_string_lossy().contains(".part0")), "{:?}", walk(&dir));
     let sums = std::fs::read_to_string(dir.join(".device/parts.sha256")).unwrap();
     assert_eq!(sums.lines().count(), 2, "{sums}");
-    for (name, prefix, want) in [("core", "xzpart", &core), ("extra", "extrapart", &extra)] {
-        let o = run(&["join", name, prefix, "joined"]);
-        assert!(o.status.success(), "{name}: {}", text(&o));
-        assert_eq!(&std::fs::read(dir.join("joined")).unwrap(), want, "{name}");
-    }
+    joins_to("core", "xzpart", &core);
+    joins_to("extra", "extrapart", &extra);
     let _ = std::fs::remove_dir_all(dir);
 }
