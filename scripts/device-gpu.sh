@@ -110,9 +110,12 @@ place_parts() {
   local name
   for name in $(awk '$2 != "core.tar.xz" && $2 != "extra.tar.xz" {print $2}' .device/parts.sha256); do
     compgen -G ".device/$name.part*" > /dev/null || continue
-    if [ -e ".device/$name" ]; then rm -f ".device/$name".part*; else
-      find .device -maxdepth 1 -name "$name.part*" | sort | xargs cat > ".device/$name" && rm -f ".device/$name".part*
+    # A whole copy already in .device is the newer one; pieces that do not match their checksum stay, named.
+    if [ ! -e ".device/$name" ] && ! join_parts "$name" "$name.part" ".device/$name"; then
+      rm -f ".device/$name"
+      exit 1
     fi
+    rm -f ".device/$name".part*
     sed -i "/  $name\$/d" .device/parts.sha256
   done
   local -a room=()

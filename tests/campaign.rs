@@ -632,5 +632,14 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     assert_eq!(sums.lines().count(), 2, "{sums}");
     joins_to("core", "xzpart", &core);
     joins_to("extra", "extrapart", &extra);
+    // A stale piece is not joined into a wrong file: repart stops naming it and keeps the pieces.
+    std::fs::write(dir.join(".device/blocks.mcap"), &recording).unwrap();
+    assert!(run(&["fit"]).status.success());
+    let piece = walk(&dir).into_iter().find(|p| p.to_string_lossy().ends_with("blocks.mcap.part00")).unwrap();
+    std::fs::write(&piece, noise(2_000, 7)).unwrap();
+    let o = run(&["repart"]);
+    assert!(!o.status.success() && text(&o).contains("blocks.mcap"), "{}", text(&o));
+    assert!(!dir.join(".device/blocks.mcap").exists(), "{}", text(&o));
+    assert!(dir.join(".device/blocks.mcap.part00").is_file(), "{:?}", walk(&dir));
     let _ = std::fs::remove_dir_all(dir);
 }
