@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Commits-ready import of what a GPU protocol run returned (`device-gpu.sh protocol-wait`'s runs.tgz): each
 # task's small files (summaries, evaluations, metrics gzipped, probes, the pretrained encoder; no checkpoints) into docs/results/<task>/, the
-# run's logs into docs/results/<task>/logs/, then the report over all tasks (docs/results/report.md).
+# run's logs into docs/results/<task>/logs/, then the report over all tasks (docs/results/report.md). A later
+# seed of a filed task is filed beside the earlier ones (its logs into logs-seedN/).
 #   scripts/gpu-results.sh FILES_AT/runs.tgz "H100, 2026-12-20"
 set -euo pipefail
 tgz=$1 machine=${2:?say which machine and date the run came from}
@@ -24,7 +25,19 @@ for task in $found; do
   if [ "$task" != "$protocol_task" ] && [ -d "$docs/$task" ]; then
     echo "$task: kept as filed before (this archive's logs are $protocol_task's)"; continue
   fi
-  rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
+  # A later seed of a task filed before (`protocol-start TASK -s 'seeds=[1]'`) goes beside the filed seeds: only
+  # the archive's own seed folders are replaced, and its logs, run.toml and machine go under names of their seeds.
+  seeds=$(find "$tmp/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' | sort -u | tr '\n' ' ')
+  others=$( (find "$docs/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' 2>/dev/null || true) \
+    | sort -u | grep -vxF -f <(tr ' ' '\n' <<< "$seeds" | grep .) || true)
+  sfx=
+  if [ -n "$others" ]; then
+    sfx=-$(echo $seeds | tr ' ' '-')
+    for s in $seeds; do rm -rf "$docs/$task"/*/"$s"; done
+    echo "$task: $(echo $seeds) beside $(echo $others) filed before"
+  else
+    rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
+  fi
   (cd "$tmp" && find "$task" \( -name summary.json -o -name probes.json -o -name eval.jsonl -o -name metrics.jsonl \
     -o -name config.toml -o -name encoder.safetensors \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)
   # Training logs are filed gzipped (afro report reads metrics.jsonl.gz): every filed byte travels with each
@@ -32,12 +45,12 @@ for task in $found; do
   find "$docs/$task" -name metrics.jsonl -exec gzip -9nf {} +
   if [ "$task" = "$protocol_task" ]; then
     # The DDIM updates compared on the same policies (`SAMPLERS=N protocol-start`), where the run made them.
-    if [ -d "$tmp/samplers-$task" ]; then cp -r "$tmp/samplers-$task" "$docs/$task/samplers"; fi
-    mkdir -p "$docs/$task/logs"
-    cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs/" 2>/dev/null || true
-    if [ -f "$tmp/run.toml" ]; then cp "$tmp/run.toml" "$docs/$task/run.toml"; fi
+    if [ -d "$tmp/samplers-$task" ]; then rm -rf "$docs/$task/samplers$sfx" && cp -r "$tmp/samplers-$task" "$docs/$task/samplers$sfx"; fi
+    rm -rf "$docs/$task/logs$sfx" && mkdir -p "$docs/$task/logs$sfx"
+    cp "$tmp"/*.log "$tmp"/*.txt "$docs/$task/logs$sfx/" 2>/dev/null || true
+    if [ -f "$tmp/run.toml" ]; then cp "$tmp/run.toml" "$docs/$task/run$sfx.toml"; fi
   fi
-  echo "$machine" > "$docs/$task/machine.txt"
+  echo "$machine" > "$docs/$task/machine$sfx.txt"
   echo "$task: $(find "$docs/$task" -name summary.json | wc -l) runs"
 done
 "$afro" report "$docs" --out "$docs" 2>&1 | tail -3

@@ -257,6 +257,41 @@ fn the_protocol_script_runs_both_methods_and_its_results_are_filed_with_a_report
     assert_eq!(read(&hp.join("logs/protocol.log")), "the second protocol\n");
     assert!(read(&hp.join("run.toml")).contains("\"handle-press\""));
     assert!(hp.join("afro/seed0/summary.json").is_file() && hp.join("dp3/seed0/policy/eval.jsonl").is_file());
+
+    // A second seed of a filed task (`protocol-start TASK -s 'seeds=[1]'`) goes beside the first: seed 0's runs,
+    // logs and machine stay, seed 1's logs and machine get names of their own. (dial-turn's runs renamed.)
+    let third = dir.join("third");
+    std::fs::create_dir_all(&third).unwrap();
+    let untar = Command::new("tar").arg("-C").arg(&third).arg("-xzf").arg(out.join("runs.tgz")).status().unwrap();
+    assert!(untar.success());
+    for method in ["afro", "dp3", "dynamo3d", "pretrain-afro", "pretrain-dynamo3d"] {
+        let from = third.join("dial-turn").join(method);
+        std::fs::rename(from.join("seed0"), from.join("seed1")).unwrap();
+    }
+    std::fs::write(third.join("protocol.log"), "the seed-1 protocol\n").unwrap();
+    let tgz = dir.join("third.tgz");
+    assert!(Command::new("tar").arg("-C").arg(&third).arg("-czf").arg(&tgz).arg(".").status().unwrap().success());
+    let file_seed1 = || {
+        let mut c = script("gpu-results.sh");
+        c.arg(&tgz).arg("CPU test, seed 1").env("DOCS", &results).env("AFRO", "true");
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        text(&o)
+    };
+    assert!(file_seed1().contains("dial-turn: seed1 beside seed0 filed before"));
+    for method in ["afro", "dp3", "dynamo3d"] {
+        assert!(task.join(method).join("seed0/summary.json").is_file(), "{method} seed 0 kept");
+        assert!(task.join(method).join("seed1/policy/eval.jsonl").is_file(), "{method} seed 1 filed");
+    }
+    assert!(task.join("pretrain-afro/seed1/encoder.safetensors").is_file());
+    assert!(read(&task.join("logs/protocol.log")).contains("report (exit 0)"));
+    assert_eq!(read(&task.join("logs-seed1/protocol.log")), "the seed-1 protocol\n");
+    assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test");
+    assert_eq!(read(&task.join("machine-seed1.txt")).trim(), "CPU test, seed 1");
+    // Filing the same seed again replaces it alone.
+    std::fs::write(task.join("dp3/seed1/stale.txt"), "from the first filing").unwrap();
+    assert!(file_seed1().contains("dial-turn: seed1 beside seed0 filed before"));
+    assert!(!task.join("dp3/seed1/stale.txt").exists() && task.join("dp3/seed0/summary.json").is_file());
     let _ = std::fs::remove_dir_all(dir);
 }
 
