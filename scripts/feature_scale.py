@@ -10,7 +10,10 @@ init of DP3's PointNet (the torch default init, scripts/probe_object.random_poin
   the norm of its weights, and the output's spread along those weights over either set of frames;
 - the same read-out's weights' norm once each output is standardised over the episode frames (what
   `policy.feature_init = "standardize"` does over the demos): the weight a policy must learn to read the object
-  from standardised features, small where the object moves the outputs as much as the arm does.
+  from standardised features, small where the object moves the outputs as much as the arm does;
+- the same once the outputs are whitened over the episode frames (their covariance's inverse square root, with
+  `--whiten-eps` times its mean eigenvalue added), and that read-out's held-out R²: whether a full-covariance
+  rescaling would give the object's direction the arm's scale where a per-dimension one does not.
 Trained encoders (`--encoder LABEL=PATH`, a PyTorch-named PointNet such as a run's `encoder.safetensors`) are
 measured beside the random inits.
 
@@ -48,6 +51,13 @@ def read_out(z: np.ndarray, y: np.ndarray, train: np.ndarray, alpha: float) -> t
     return float(r2), beta[:-1]
 
 
+def whitening(z: np.ndarray, eps: float) -> np.ndarray:
+    """The symmetric inverse square root of z's covariance, eps times its mean eigenvalue added (ZCA)."""
+    values, vectors = np.linalg.eigh(np.cov(z, rowvar=False))
+    values = np.maximum(values, 0.0) + eps * max(values.mean(), 1e-30)
+    return (vectors / np.sqrt(values)) @ vectors.T
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("task")
@@ -57,6 +67,7 @@ def main() -> None:
     ap.add_argument("--inits", type=int, default=2, help="random inits (seeds 1000, 1001, ...)")
     ap.add_argument("--alpha", type=float, default=1e-3)
     ap.add_argument("--above", type=float, default=0.01, help="world height of the table-free cloud's floor (m)")
+    ap.add_argument("--whiten-eps", type=float, default=1e-3, help="added to the covariance, times its mean eigenvalue")
     ap.add_argument("--encoder", action="append", default=[], metavar="LABEL=PATH", help="a trained PointNet")
     a = ap.parse_args()
     probe_object, first_frame = _script("probe_object"), _script("probe_first_frame")
@@ -72,8 +83,9 @@ def main() -> None:
     train = np.arange(a.starts) % 4 != 0
     print(f"| {a.task}, 512 points | init | output std per dimension: first frames / episode frames | "
           "read-out of the start's y from raw outputs: held-out R² | weights' norm | "
-          "spread along the weights: first frames / episode frames | weights' norm, outputs standardised |")
-    print("|---|---|---|---|---|---|---|")
+          "spread along the weights: first frames / episode frames | weights' norm, outputs standardised | "
+          "outputs whitened: weights' norm / held-out R² |")
+    print("|---|---|---|---|---|---|---|---|")
     encoders = [(str(1000 + i), probe_object.random_pointnet(1000 + i), "") for i in range(a.inits)]
     for spec in a.encoder:
         label, path = spec.split("=", 1)
@@ -94,9 +106,10 @@ def main() -> None:
             u = beta / np.linalg.norm(beta)
             m, sd = ze.mean(0), np.maximum(ze.std(0), 1e-8)
             _, beta_std = read_out((zf - m) / sd, y, train, a.alpha)
+            r2_white, beta_white = read_out((zf - m) @ whitening(ze, a.whiten_eps), y, train, a.alpha)
             print(f"| {name} | {label} | {zf.std(0).mean():.4f} / {ze.std(0).mean():.4f} | {r2:.3f} | "
                   f"{np.linalg.norm(beta):.1f} | {(zf @ u).std():.4f} / {(ze @ u).std():.4f} | "
-                  f"{np.linalg.norm(beta_std):.2f} |", flush=True)
+                  f"{np.linalg.norm(beta_std):.2f} | {np.linalg.norm(beta_white):.2f} / {r2_white:.3f} |", flush=True)
 
 
 if __name__ == "__main__":
