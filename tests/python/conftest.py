@@ -6,15 +6,28 @@ zeros/ones) and random inputs of concrete sizes, so each op test can compare aga
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
+import pathlib
 import warnings
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
 import pytest
 
 import afro
+
+
+def load_script(name: str) -> ModuleType:
+    """scripts/NAME.py imported as a module (the scripts are not a package), for tests of its functions."""
+    path = pathlib.Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
 
 # CPU has no buffer donation; jax warns every time a donating function runs. That is expected here.
 warnings.filterwarnings("ignore", message=".*[Dd]onat.*")

@@ -1,15 +1,11 @@
 """scripts/cloud_object_points.py: counting a cloud's points near a per-episode centre."""
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import numpy as np
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("cloud_object_points", _ROOT / "scripts" / "cloud_object_points.py")
-cloud_object_points = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(cloud_object_points)
+from conftest import load_script
+
+cloud_object_points = load_script("cloud_object_points")
 
 
 def test_points_are_counted_within_the_radius_of_their_own_episodes_centre():

@@ -1,15 +1,11 @@
 """scripts/expert_aim.py: the closest approach and the slopes of the aim on the object's start."""
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import numpy as np
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("expert_aim", _ROOT / "scripts" / "expert_aim.py")
-expert_aim = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(expert_aim)
+from conftest import load_script
+
+expert_aim = load_script("expert_aim")
 
 
 def test_the_closest_approach_is_the_gripper_at_its_nearest_step_to_the_object():

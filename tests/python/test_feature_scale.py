@@ -1,15 +1,11 @@
 """scripts/feature_scale.py: the ridge read-out and the whitening that gives every direction the same spread."""
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import numpy as np
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("feature_scale", _ROOT / "scripts" / "feature_scale.py")
-feature_scale = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(feature_scale)
+from conftest import load_script
+
+feature_scale = load_script("feature_scale")
 
 
 def test_whitening_turns_a_correlated_cloud_into_unit_covariance():

@@ -1,15 +1,11 @@
 """scripts/probe_first_frame.py: farthest point sampling and the table-free cloud."""
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import numpy as np
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("probe_first_frame", _ROOT / "scripts" / "probe_first_frame.py")
-probe_first_frame = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(probe_first_frame)
+from conftest import load_script
+
+probe_first_frame = load_script("probe_first_frame")
 
 
 def test_sampling_keeps_only_points_above_the_floor_farthest_first():

@@ -7,16 +7,12 @@ either of DP3's and AFRO's prefixes.
 """
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import numpy as np
 import pytest
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
-_spec = importlib.util.spec_from_file_location("probe_object", _ROOT / "scripts" / "probe_object.py")
-probe_object = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(probe_object)
+from conftest import load_script
+
+probe_object = load_script("probe_object")
 
 
 def test_ridge_scores_a_linear_target_near_one_and_noise_near_zero():
