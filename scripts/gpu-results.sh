@@ -27,9 +27,10 @@ for task in $found; do
   fi
   # A later seed of a task filed before (`protocol-start TASK -s 'seeds=[1]'`) goes beside the filed seeds: only
   # the archive's own seed folders are replaced, and its logs, run.toml and machine go under names of their seeds.
-  seeds=$(find "$tmp/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' | sort -u | tr '\n' ' ')
-  others=$( (find "$docs/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' 2>/dev/null || true) \
-    | sort -u | grep -vxF -f <(tr ' ' '\n' <<< "$seeds" | grep .) || true)
+  seeds=$(find "$tmp/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' | sort -u)
+  # (grep -F takes each line of $seeds as a pattern.)
+  others=$(find "$docs/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' 2>/dev/null | sort -u \
+    | grep -vxF "$seeds" || true)
   sfx=
   if [ -n "$others" ]; then
     sfx=-$(echo $seeds | tr ' ' '-')
