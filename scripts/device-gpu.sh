@@ -41,6 +41,9 @@ export_encoders() {
   find "$1" -name last.safetensors \( -path '*/policy/*' -o -path '*/pretrain-*' \) | while read -r ck; do
     out=$(dirname "$ck")/encoder.safetensors
     [ "$out" -nt "$ck" ] && continue
+    # A pretraining stopped at its time limit (PRETRAIN_SECONDS) is not the pretrained encoder: none is
+    # exported until it is done, so the filed results hold no half-trained one.
+    case $ck in */pretrain-*) checkpoint_done "$ck" || { rm -f "$out"; continue; } ;; esac
     python3 -m afro export encoder "$ck" --out "$out" < /dev/null > /dev/null 2>> "$1/export.log" \
       || echo "the encoder export of $ck failed ($1/export.log)"
   done
@@ -139,6 +142,12 @@ holds_online_parameters() {
 f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]
 sys.exit(0 if any(k.startswith("params/online.") for k in json.loads(f.read(n))) else 1)' "$1"
 }
+# Whether a checkpoint's stage finished (its metadata's `done`, training/src/pretrain.rs), from the header.
+checkpoint_done() {
+  python3 -c 'import json, struct, sys
+f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]
+sys.exit(0 if json.loads(f.read(n)).get("__metadata__", {}).get("done") == "true" else 1)' "$1"
+}
 # Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
 join_parts() {
@@ -151,6 +160,18 @@ join_parts() {
   echo "the $name archive's parts ($(find .device-p* -name "$prefix*" -printf '%f ' 2>/dev/null)) do not match" \
     ".device/parts.sha256: carry every .device-p* folder of one pack" >&2
   return 1
+}
+# A protocol's state an earlier machine returned (`protocol-return`, joined here by `protocol-carry` into
+# .device/resume-WHAT.tar.xz, cut by `fit` where larger than a call): unpacked into the runs folder, where
+# `protocol-start` resumes the pretraining and reuses the demos.
+unpack_resume() {
+  local runs=${RUNS:-$PWD/.device-runs} r
+  for r in $(device_files 'resume-*.tar.xz'); do
+    # A file the runs folder holds newer (a run here went on past the carried state) is kept.
+    mkdir -p "$runs" && tar -C "$runs" --keep-newer-files -xJf "$r" 2> /tmp/resume-unpack.txt \
+      || { echo "unpacking $r into $runs failed: $(tail -3 /tmp/resume-unpack.txt)" >&2; return 1; }
+    echo "protocol state from $r into $runs: $(tar -tJf "$r" | grep -c -v '/$') files"
+  done
 }
 # Warp's per-module load lines and MuJoCo-Warp's solver-iteration warnings, left out of the logs shown.
 WARP_NOISE='^Module \|solver iterations\|To disable'
@@ -333,6 +354,7 @@ case $what in
       into=.device-$(basename "$(dirname "$t")")
       mkdir -p "$into" && tar -C "$into" -xf "$t" && echo "resuming from $t (into $into)"
     done
+    unpack_resume
     # brax's PPO imports ml_collections, which the device's Python lacks: pack puts it in the core archive since
     # 2026-12-25; a wheel carried in .device (an older pack's parts) is installed here.
     for w in $(device_files 'ml_collections-*.whl'); do python3 -m pip install -q --no-deps --no-index --target "$SITE" "$w"; done
@@ -418,7 +440,8 @@ PY
     runs=${RUNS:-$PWD/.device-runs}
     mkdir -p "$runs"
     nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$runs/gpu.txt"
-    { echo "PRETRAINED=${PRETRAINED:-afro}"; printf '%s\n' "${@:3}"; } > "$runs/extra-args.txt"
+    { echo "PRETRAINED=${PRETRAINED:-afro} DP3=${DP3:-1} PRETRAIN_SECONDS=${PRETRAIN_SECONDS:-}"; printf '%s\n' "${@:3}"; } \
+      > "$runs/extra-args.txt"
     # PRETRAINED (default "afro") names the methods run beside DP3, e.g. "afro dynamo3d point-mae pointdif".
     detached "$runs/protocol.log" scripts/device-protocol.sh "$task" "$runs" "${@:3}"
     sleep "${WAIT:-20}"
@@ -466,11 +489,20 @@ PY
     AFRO="python3 -m afro" EPISODES=${EPISODES:-200} "$(dirname "$0")/compare-samplers.sh" "$runs" "${cks[@]}"
     ;;
   stop)
-    # stop METHOD...: ends the named methods' pretraining or policy processes (e.g. one that cannot finish in the
-    # time left); the protocol goes on with the others and reports those that finished. The bracket in the
-    # pattern keeps pgrep from matching this command's own shell.
+    # stop METHOD...: ends the named methods' pretraining or policy processes of the protocol in RUNS (e.g. one
+    # that cannot finish in the time left); the protocol goes on with the others and reports those that
+    # finished. Another runs folder's processes are left alone (their `-s out="..."` differs). The bracket in
+    # the pattern keeps pgrep from matching this command's own shell.
+    runs=${RUNS:-$PWD/.device-runs}
+    out=$(printf 'out="%s"' "$runs" | sed 's/[][\.*^$+?(){}|]/\\&/g')
     for m in "${@:2}"; do
-      pids=$(pgrep -f "[a]fro (pretrain|train-policy) .*--method $m\$" || true)
+      # DP3's is the protocol's `afro run` over DP3 alone (`methods` last: not a variant's); a pretrained
+      # method's, its pretraining or policy.
+      if [ "$m" = dp3 ]; then
+        pids=$(pgrep -f "[a]fro run .*$out.*methods=\\[\"dp3\"\\]\$" || true)
+      else
+        pids=$(pgrep -f "[a]fro (pretrain|train-policy) .*$out.*--method $m( |\$)" || true)
+      fi
       if [ -n "$pids" ]; then kill $pids && echo "stopped $m ($pids)"; else echo "no $m process"; fi
     done
     ;;
@@ -493,6 +525,73 @@ PY
       return_archive warp-protocol.tar.xz -C "$PWD" .device-warp
     fi
     ls -la "$OUT"
+    ;;
+  protocol-return)
+    # protocol-return demos|pretrain [METHOD]: what the next machine needs to go on with a protocol this lease
+    # cannot finish (PRETRAIN_SECONDS, device-protocol.sh), from RUNS: the demos (demos/*.mcap and their record),
+    # or each pretraining's folder (METHOD's only if named) with its last.safetensors, logs and metrics (not
+    # best.safetensors, not the exported encoder). $OUT/resume-WHAT.tar.xz in pieces of 15 MiB (PIECE_BYTES: the
+    # tests') and its checksum; one call's files come back up to 64 MiB, so the demos and the pretraining go in
+    # calls of their own. Here: `protocol-carry FILES_AT...` then `fit`.
+    # METHOD names the pretraining as its folder does (afro, dynamo3d, point_mae; point-mae is taken too).
+    runs=${RUNS:-$PWD/.device-runs} what=${2:-} method=${3:-*}
+    method=${method//-/_}
+    case $what in
+      demos) files=$(cd "$runs" && find demos -maxdepth 1 -type f \( -name '*.mcap' -o -name '*.json' \) 2>/dev/null) ;;
+      pretrain) files=$(cd "$runs" && find . -mindepth 3 -maxdepth 3 -type d -path "./*/pretrain-$method/seed*" \
+        -exec find {} -maxdepth 1 -type f ! -name best.safetensors ! -name encoder.safetensors ! -name '*.partial' \; 2>/dev/null) ;;
+      *) echo "usage: device-gpu.sh protocol-return demos|pretrain [METHOD]" >&2; exit 2 ;;
+    esac
+    [ -n "$files" ] || { echo "nothing to return for '$what' under $runs" >&2; exit 1; }
+    # A checkpoint being replaced while this reads it is read whole: the write goes to a .partial file first.
+    # xz on every core: the logs shrink tenfold, the floats a little (a pretraining's 64 MB checkpoint and its
+    # per-step log came to more than a call returns as they are).
+    echo "$files" | tar -C "$runs" -cf - -T - | xz -1 -T0 > "$OUT/resume-$what.tar.xz" \
+      || { rm -f "$OUT/resume-$what.tar.xz"; echo "packing $what under $runs failed" >&2; exit 1; }
+    size=$(stat -c %s "$OUT/resume-$what.tar.xz")
+    if [ "$size" -gt $(( 63 * 1048576 )) ]; then
+      rm -f "$OUT/resume-$what.tar.xz"
+      echo "resume-$what.tar.xz would be $size bytes, over what one call returns (64 MiB): name one METHOD, or" \
+        "return from a RUNS folder of one task" >&2; exit 1
+    fi
+    (cd "$OUT" && sha256sum "resume-$what.tar.xz" > "resume-$what.tar.xz.sha256" \
+      && split -b "${PIECE_BYTES:-$(( 15 * 1048576 ))}" -d "resume-$what.tar.xz" "resume-$what.tar.xz.part" \
+      && rm "resume-$what.tar.xz") || { echo "cutting resume-$what.tar.xz failed" >&2; exit 1; }
+    echo "resume-$what.tar.xz: $size bytes in $(ls "$OUT"/resume-"$what".tar.xz.part* | wc -l) pieces:"
+    echo "$files" | sed 's/^/  /'
+    ;;
+  protocol-carry)
+    # Here: protocol-carry FILES_AT...: the pieces protocol-return sent back (each call's files folder) joined
+    # and checked into .device/resume-WHAT.tar.xz (a later return of the same WHAT replaces it), for the next
+    # machine's setup to unpack into its runs folder. Then `fit`.
+    set -e
+    [ $# -ge 2 ] || { echo "usage: device-gpu.sh protocol-carry FILES_AT..." >&2; exit 2; }
+    mkdir -p .device
+    for d in "${@:2}"; do
+      found=
+      for sum in "$d"/resume-*.tar.xz.sha256; do
+        [ -f "$sum" ] || continue
+        found=1 name=$(basename "$sum" .sha256)
+        cat "$d/$name".part* > ".device/$name.joining"
+        want=$(cut -d' ' -f1 "$sum")
+        if [ "$(sha256sum < ".device/$name.joining" | cut -d' ' -f1)" != "$want" ]; then
+          rm -f ".device/$name.joining"
+          echo "$d: the pieces of $name ($(cd "$d" && ls "$name".part* | tr '\n' ' ')) do not match its checksum" >&2
+          exit 1
+        fi
+        # It replaces an earlier carry of the same name, whole (`fit` may have moved it into a part folder) or
+        # in pieces: setup would unpack every copy it finds.
+        find .device-p[0-9]* -maxdepth 1 \( -name "$name" -o -name "$name.part*" \) -delete 2>/dev/null || true
+        sed -i "/  $name\$/d" .device/parts.sha256 2>/dev/null || true
+        mv ".device/$name.joining" ".device/$name"
+        echo ".device/$name: $(tar -tJf ".device/$name" | grep -c -v '/$') files from $d"
+      done
+      [ -n "$found" ] || { echo "$d holds no resume-*.tar.xz.sha256 (protocol-return's files)" >&2; exit 1; }
+    done
+    echo "then: scripts/device-gpu.sh fit"
+    ;;
+  resume)  # what setup does with the carried protocol state (resume-*.tar.xz), on its own
+    unpack_resume
     ;;
   expert)
     # PPO expert of an Adroit task for at most BUDGET seconds (the parameters are saved after every PPO
@@ -583,7 +682,7 @@ PY
     fi
     ;;
   *)
-    echo "usage: device-gpu.sh pack|repart|fit|slim|full|expert-carry DIR [NAME]|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim|starts] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
+    echo "usage: device-gpu.sh pack|repart|fit|slim|full|expert-carry DIR [NAME]|receive|setup|join NAME PREFIX OUT|trim DIR|bench|parallel|realworld|protocol TASK|protocol-start TASK|[PAIR=ema|ddim|starts] variants-start TASK FILE|pair-after RUNS FILE|stop METHOD...|protocol-wait SECONDS|protocol-return demos|pretrain [METHOD]|protocol-carry FILES_AT...|resume|expert TASK|experts-start TASK...|experts-wait SECONDS" >&2
     exit 2
     ;;
 esac

@@ -5,6 +5,10 @@
 # PRETRAINED lists the methods with a pretraining (afro, dynamo3d, point-mae, pointdif, ...): each one's
 # pretraining then policy runs as its own process beside DP3's; the card's memory is shared out evenly. The
 # report run at the end covers DP3 and the methods that finished.
+# A protocol longer than a machine's lease (Adroit's 100 demos) runs in pieces: PRETRAIN_SECONDS=S stops each
+# pretraining at its first epoch end after S seconds (saved; no policy then), `device-gpu.sh protocol-return`
+# brings its folder and the demos back, and on the next machine (`protocol-carry` here, `setup` there) DP3=0
+# leaves out DP3 (filed from the first machine) while the pretraining resumes and its policy follows.
 set -uo pipefail
 task=$1 runs=$2
 shift 2
@@ -12,19 +16,35 @@ read -ra pretrained <<< "${PRETRAINED:-afro}"
 cfg=("${CONFIG:-configs/paper.toml}" --quiet -s "tasks=[\"$task\"]" -s "out=\"$runs\"" "$@")
 stamp() { echo "[$(date -u +%H:%M:%S)] $*"; }
 # Each process preallocates its share (JAX's default would take 75 % in the first one).
-processes=$(( ${#pretrained[@]} + 1 ))
+dp3=${DP3:-1}
+case $dp3 in
+  0 | 1) ;;
+  *) stamp "DP3=$dp3: 1 (the default) runs DP3, 0 leaves it out"; exit 2 ;;
+esac
+processes=$(( ${#pretrained[@]} + dp3 ))
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(python3 -c "print(round(0.9 / $processes, 2))")}
-stamp "dp3: demos, then the policy ($processes processes, each $XLA_PYTHON_CLIENT_MEM_FRACTION of the GPU's memory)"
-python3 -m afro run "${cfg[@]}" -s 'methods=["dp3"]' > "$runs/dp3.log" 2>&1 &
-dp3=$!
-# The demos are ready once the sweep starts its first run (made here, or a `[datasets]` file).
-while ! grep -q "^run 1/" "$runs/dp3.log" 2> /dev/null && kill -0 "$dp3" 2> /dev/null; do sleep 2; done
-grep -q "^run 1/" "$runs/dp3.log" || { stamp "no demos: see dp3.log"; exit 1; }
+if [ "$dp3" = 1 ]; then
+  stamp "dp3: demos, then the policy ($processes processes, each $XLA_PYTHON_CLIENT_MEM_FRACTION of the GPU's memory)"
+  python3 -m afro run "${cfg[@]}" -s 'methods=["dp3"]' > "$runs/dp3.log" 2>&1 &
+  dp3_pid=$!
+  # The demos are ready once the sweep starts its first run (made here, or a `[datasets]` file).
+  while ! grep -q "^run 1/" "$runs/dp3.log" 2> /dev/null && kill -0 "$dp3_pid" 2> /dev/null; do sleep 2; done
+  grep -q "^run 1/" "$runs/dp3.log" || { stamp "no demos: see dp3.log"; exit 1; }
+else
+  # The demos come from the machine that ran DP3 (protocol-return demos); `afro pretrain` names them if absent.
+  stamp "dp3 left out (DP3=0; $processes processes, each $XLA_PYTHON_CLIENT_MEM_FRACTION of the GPU's memory)"
+fi
 pids=()
 for m in "${pretrained[@]}"; do
   (
     stamp "$m: pretraining"
-    python3 -m afro pretrain "${cfg[@]}" --method "$m" > "$runs/$m.log" 2>&1 || { stamp "$m done (exit $?)"; exit 1; }
+    # (--method last: `device-gpu.sh stop METHOD` finds the process by its command line's end.)
+    python3 -m afro pretrain "${cfg[@]}" ${PRETRAIN_SECONDS:+--max-seconds "$PRETRAIN_SECONDS"} --method "$m" \
+      > "$runs/$m.log" 2>&1
+    code=$?
+    # 75: stopped at PRETRAIN_SECONDS with its state saved, for the next machine to resume.
+    [ "$code" -eq 75 ] && { stamp "$m: pretraining stopped at its time limit (resumable)"; exit 75; }
+    [ "$code" -eq 0 ] || { stamp "$m done (exit $code)"; exit 1; }
     stamp "$m: policy"
     python3 -m afro train-policy "${cfg[@]}" --method "$m" >> "$runs/$m.log" 2>&1
     code=$?
@@ -34,20 +54,28 @@ for m in "${pretrained[@]}"; do
   pids+=($!)
 done
 for p in "${pids[@]}"; do wait "$p"; done
-wait "$dp3"
-stamp "dp3 done (exit $?)"
-# The report run covers DP3 and the methods whose policy finished: one that failed or was stopped
-# (`device-gpu.sh stop METHOD`) would otherwise start its pretraining again here.
+# The report run covers the methods that finished: one that failed or was stopped (`device-gpu.sh stop
+# METHOD`) would otherwise start its pretraining, or DP3 its policy, again here.
 finished=()
+if [ "$dp3" = 1 ]; then
+  wait "$dp3_pid"
+  code=$?
+  stamp "dp3 done (exit $code)"
+  [ "$code" -eq 0 ] && finished+=(dp3)
+fi
 for m in "${pretrained[@]}"; do [ -f "$runs/$m.done" ] && finished+=("$m"); done
-methods=$(printf '"%s", ' dp3 "${finished[@]}")
-python3 -m afro run "${cfg[@]}" -s "methods=[${methods%, }]" > "$runs/report.log" 2>&1
-stamp "report (exit $?)"
+if [ ${#finished[@]} -gt 0 ]; then
+  methods=$(printf '"%s", ' "${finished[@]}")
+  python3 -m afro run "${cfg[@]}" -s "methods=[${methods%, }]" > "$runs/report.log" 2>&1
+  stamp "report (exit $?)"
+else
+  stamp "no method finished: no report"
+fi
 # SAMPLERS=N: each finished policy's last checkpoint evaluated on N episodes with both DDIM updates (the same
 # parameters and episodes; scripts/compare-samplers.sh), into $runs/samplers-TASK/.
 if [ -n "${SAMPLERS:-}" ]; then
   cks=()
-  for m in dp3 "${finished[@]}"; do
+  for m in "${finished[@]}"; do
     for ck in "$runs/$task/$m"/seed*/policy/last.safetensors; do [ -f "$ck" ] && cks+=("$ck"); done
   done
   AFRO="python3 -m afro" EPISODES=$SAMPLERS scripts/compare-samplers.sh "$runs/samplers-$task" "${cks[@]}" \

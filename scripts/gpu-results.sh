@@ -25,19 +25,41 @@ for task in $found; do
   if [ "$task" != "$protocol_task" ] && [ -d "$docs/$task" ]; then
     echo "$task: kept as filed before (this archive's logs are $protocol_task's)"; continue
   fi
-  # A later seed of a task filed before (`protocol-start TASK -s 'seeds=[1]'`) goes beside the filed seeds: only
-  # the archive's own seed folders are replaced, and its logs, run.toml and machine go under names of their seeds.
-  seeds=$(find "$tmp/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' | sort -u)
-  # (grep -F takes each line of $seeds as a pattern.)
-  others=$(find "$docs/$task" -mindepth 2 -maxdepth 2 -type d -name 'seed*' -printf '%f\n' 2>/dev/null | sort -u \
-    | grep -vxF "$seeds" || true)
+  # What of a task filed before an archive replaces: the (method, seed) folders it holds. A later seed
+  # (`protocol-start TASK -s 'seeds=[1]'`) goes beside the filed seeds, its logs, run.toml and machine under names
+  # of its seeds; a protocol that ran in pieces (DP3 on one machine, AFRO's resumed pretraining and policy on the
+  # next: device-protocol.sh's DP3=0) adds its methods beside those filed with the same seed, under names of its
+  # methods.
+  pairs=$(cd "$tmp/$task" && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' | sort -u)
+  # A pretraining the archive holds unfinished (no encoder: a first piece's, stopped at PRETRAIN_SECONDS) does
+  # not replace one filed finished.
+  for p in $pairs; do
+    case $p in pretrain-*)
+      if [ ! -f "$tmp/$task/$p/encoder.safetensors" ] && [ -f "$docs/$task/$p/encoder.safetensors" ]; then
+        rm -rf "${tmp:?}/$task/$p" && echo "$task: $p kept as filed (finished; the archive's is not)"
+      fi ;;
+    esac
+  done
+  pairs=$(cd "$tmp/$task" && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' | sort -u)
+  seeds=$(echo "$pairs" | sed 's|.*/||' | sort -u)
+  # (grep -F takes each line of a list as a pattern.)
+  others=$(cd "$docs/$task" 2>/dev/null && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' \
+    | sort -u | grep -vxF "$pairs" || true)
+  beside=$(echo "$others" | grep -E "/($(echo $seeds | tr ' ' '|'))\$" || true)
   sfx=
-  if [ -n "$others" ]; then
-    sfx=-$(echo $seeds | tr ' ' '-')
-    for s in $seeds; do rm -rf "$docs/$task"/*/"$s"; done
-    echo "$task: $(echo $seeds) beside $(echo $others) filed before"
-  else
+  if [ -z "$others" ]; then
     rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
+  else
+    if [ -n "$beside" ]; then
+      sfx=-$(echo "$pairs" | sed 's|/.*||' | { grep -v '^pretrain-' || true; } | sort -u | tr '\n' '-' | sed 's/-$//')
+      # Beside other seeds too, the seed goes in the names (a second seed's second piece is not the first's).
+      if echo "$others" | grep -vqE "/($(echo $seeds | tr ' ' '|'))\$"; then sfx=$sfx-$(echo $seeds | tr ' ' '-'); fi
+      echo "$task: $(echo $pairs) beside $(echo $beside) filed before"
+    else
+      sfx=-$(echo $seeds | tr ' ' '-')
+      echo "$task: $(echo $seeds) beside $(echo $(echo "$others" | sed 's|.*/||' | sort -u)) filed before"
+    fi
+    for p in $pairs; do rm -rf "${docs:?}/$task/$p"; done
   fi
   (cd "$tmp" && find "$task" \( -name summary.json -o -name probes.json -o -name eval.jsonl -o -name metrics.jsonl \
     -o -name config.toml -o -name encoder.safetensors \) -print0 | tar --null -cf - -T -) | (cd "$docs" && tar -xf -)

@@ -55,7 +55,7 @@ pub enum Command {
     /// evaluations, then the report. Resumes after a kill.
     Run(cmd::pipeline::ConfigArgs),
     /// AFRO pretraining of one task and seed of a config (resumes from its checkpoint).
-    Pretrain(cmd::pipeline::StageArgs),
+    Pretrain(cmd::pipeline::PretrainArgs),
     /// Policy training with periodic MJX evaluation for one task, method and seed of a config.
     TrainPolicy(cmd::pipeline::StageArgs),
     /// Evaluate a policy checkpoint on batched MJX episodes.
@@ -105,6 +105,10 @@ pub fn run(argv: Vec<String>) -> i32 {
     };
     match result {
         Ok(()) => 0,
+        Err(e) if e.is::<cmd::pipeline::StoppedAtLimit>() => {
+            eprintln!("{e}");
+            75
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             1

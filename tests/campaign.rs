@@ -434,24 +434,46 @@ fn an_unfinished_variant_is_filed_with_the_evaluations_it_finished() {
 #[test]
 fn stop_ends_the_named_methods_processes_only() {
     let dir = common::scratch("campaign", "stop");
-    let sleeper = |method: &str| {
-        // A process whose command line reads like the protocol's `python3 -m afro pretrain ... --method M`.
-        Command::new("python3")
-            .args(["-c", "import time; time.sleep(120)", "afro", "pretrain", "--quiet", "--method", method])
-            .spawn()
-            .unwrap()
+    // Processes whose command lines read like the protocol's in RUNS (`-s out="RUNS"`, then the method), and
+    // the same of another runs folder (another protocol on the machine, or another test), which stays.
+    let runs = dir.join("runs").display().to_string();
+    let out_of = |runs: &str| format!("out=\"{runs}\"");
+    let sleeper = |out: &str, tail: &[&str]| {
+        let mut c = Command::new("python3");
+        c.args(["-c", "import time; time.sleep(120)", "afro"]).args(tail.iter().map(|t| t.replace("OUT", out)));
+        c.spawn().unwrap()
     };
-    let (mut baseline, mut afro) = (sleeper("dynamo3d"), sleeper("afro"));
+    let pretrain = |out: &str, method: &str| sleeper(out, &["pretrain", "-s", "OUT", "--quiet", "--method", method]);
+    let other = format!("{runs}-other");
+    let mut baseline = pretrain(&out_of(&runs), "dynamo3d");
+    let mut afro = pretrain(&out_of(&runs), "afro");
+    let mut elsewhere = pretrain(&out_of(&other), "dynamo3d");
+    // DP3 is the protocol's `afro run` over DP3 alone (its `methods` last), not a variant's run of DP3.
+    let mut dp3 = sleeper(&out_of(&runs), &["run", "cfg.toml", "-s", "OUT", "-s", "methods=[\"dp3\"]"]);
+    let variant = ["run", "cfg.toml", "-s", "methods=[\"dp3\"]", "-s", "OUT", "-s", "policy.epochs=3"];
+    let mut variant = sleeper(&out_of(&format!("{runs}/v")), &variant);
+    // A pretraining with a time limit: its method is not the command line's last word everywhere.
+    let mut limited = sleeper(&out_of(&runs), &["pretrain", "-s", "OUT", "--method", "pointdif", "--max-seconds", "9"]);
     std::thread::sleep(std::time::Duration::from_millis(300));
-    let o = device_gpu(&dir, &["stop", "dynamo3d", "pointdif"]).output().unwrap();
-    assert!(o.status.success(), "{}", text(&o));
-    assert!(text(&o).contains(&format!("stopped dynamo3d ({})", baseline.id())), "{}", text(&o));
-    assert!(text(&o).contains("no pointdif process"), "{}", text(&o));
-    let status = baseline.wait().unwrap();
-    assert!(!status.success(), "dynamo3d was ended by a signal");
-    assert!(afro.try_wait().unwrap().is_none(), "afro runs on");
-    afro.kill().unwrap();
-    let _ = afro.wait();
+    let stop = |methods: &[&str]| {
+        let mut c = device_gpu(&dir, &[&["stop"], methods].concat());
+        let o = c.env("RUNS", &runs).output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        text(&o)
+    };
+    let said = stop(&["dynamo3d", "point-mae"]);
+    assert!(said.contains(&format!("stopped dynamo3d ({})", baseline.id())), "{said}");
+    assert!(said.contains("no point-mae process"), "{said}");
+    assert!(!baseline.wait().unwrap().success(), "dynamo3d was ended by a signal");
+    let said = stop(&["dp3", "pointdif"]);
+    assert!(said.contains(&format!("stopped dp3 ({})", dp3.id())), "{said}");
+    assert!(said.contains(&format!("stopped pointdif ({})", limited.id())), "{said}");
+    assert!(!dp3.wait().unwrap().success() && !limited.wait().unwrap().success());
+    for p in [&mut afro, &mut elsewhere, &mut variant] {
+        assert!(p.try_wait().unwrap().is_none(), "afro, the other folder's dynamo3d and the variant run on");
+        p.kill().unwrap();
+        let _ = p.wait();
+    }
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -760,4 +782,176 @@ fn an_expert_folder_of_its_own_trains_and_comes_back_apart_from_the_default_one(
     let o = device_gpu(&dir, &["expert-carry", dir.to_str().unwrap()]).output().unwrap();
     assert!(!o.status.success() && text(&o).contains("has no expert.safetensors"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A protocol longer than one machine's lease, in two pieces. On the first machine DP3 finishes while AFRO's
+/// pretraining stops at `PRETRAIN_SECONDS` (saved, no policy); DP3 is filed, `protocol-return` sends the
+/// pretraining's folder and the demos back in checked pieces, `protocol-carry` joins them into `.device/`, and on
+/// the next machine (`resume`, as `setup` does) the pretraining resumes where it stopped with `DP3=0`, its policy
+/// follows, and the filing adds AFRO beside the DP3 filed from the first machine.
+#[test]
+fn a_protocol_resumes_on_the_next_machine_and_is_filed_beside_its_first_piece() {
+    use afro_training::checkpoint::Checkpoint;
+    let dir = common::scratch("campaign", "pieces");
+    let bin = device_python(&dir);
+    let tiny = std::fs::read_to_string(tiny_dial_turn_config(&dir)).unwrap();
+    // The demos as the first machine made them (in the runs folder, not a `[datasets]` file), and two
+    // pretraining epochs so that stopping after the first leaves it unfinished.
+    let datasets = tiny.find("[datasets]").unwrap();
+    let tiny = format!("{}{}", &tiny[..datasets], &tiny[tiny.find("[demos]").unwrap()..])
+        .replace("[demos]\n", "[demos]\nepisodes = 3\n")
+        .replace("[pretrain]\nepochs = 1", "[pretrain]\nepochs = 2");
+    let config = dir.join("pieces.toml");
+    std::fs::write(&config, tiny).unwrap();
+    let (first, next) = (dir.join("first"), dir.join("next"));
+    std::fs::create_dir_all(first.join("runs/demos")).unwrap();
+    std::fs::copy(dir.join("dial-turn.mcap"), first.join("runs/demos/dial-turn.mcap")).unwrap();
+    std::fs::create_dir_all(&next).unwrap();
+    let read = |p: &Path| std::fs::read_to_string(p).unwrap_or_else(|e| format!("{}: {e}", p.display()));
+    let protocol = |runs: &Path, envs: &[(&str, &str)]| {
+        let log = std::fs::File::create(runs.join("protocol.log")).unwrap();
+        let mut c = script("device-protocol.sh");
+        c.arg("dial-turn").arg(runs).env("CONFIG", &config).env("PRETRAINED", "afro");
+        c.envs(envs.iter().copied()).stdout(log.try_clone().unwrap()).stderr(log);
+        with_path(&mut c, &bin);
+        let status = c.status().unwrap();
+        let logs = ["protocol.log", "dp3.log", "afro.log", "report.log"].map(|l| read(&runs.join(l))).join("\n");
+        assert!(status.success(), "{logs}");
+        logs
+    };
+    let device = |at: &Path, args: &[&str], envs: &[(&str, &Path)]| {
+        let mut c = device_gpu(at, args);
+        c.envs(envs.iter().copied());
+        with_path(&mut c, &bin);
+        c.output().unwrap()
+    };
+    let results = dir.join("results");
+    let file = |tgz: &Path, machine: &str| {
+        let mut c = script("gpu-results.sh");
+        c.arg(tgz).arg(machine).env("DOCS", &results).env("AFRO", AFRO);
+        with_path(&mut c, &bin);
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+        text(&o)
+    };
+
+    // The first machine: DP3 whole, AFRO's pretraining one epoch of two.
+    let runs = first.join("runs");
+    let logs = protocol(&runs, &[("PRETRAIN_SECONDS", "0")]);
+    assert!(logs.contains("afro: pretraining stopped at its time limit (resumable)"), "{logs}");
+    assert!(!logs.contains("afro: policy") && logs.contains("dp3 done (exit 0)"), "{logs}");
+    assert!(logs.contains("report (exit 0)") && read(&runs.join("afro.log")).contains("resumes"), "{logs}");
+    let pretrain = Path::new("dial-turn/pretrain-afro/seed0");
+    let meta = Checkpoint::read_meta(&runs.join(pretrain).join("last.safetensors")).unwrap();
+    assert_eq!((meta.epoch, meta.extra.get("done").map(String::as_str)), (1, Some("false")));
+    let log_before = read(&runs.join(pretrain).join("metrics.jsonl"));
+    let records_before = log_before.lines().count();
+    let out = first.join("out");
+    let o = device(&first, &["protocol-wait", "0"], &[("RUNS", &runs), ("OUT", &out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    file(&out.join("runs.tgz"), "CPU test, first machine");
+    assert!(results.join("dial-turn/dp3/seed0/summary.json").is_file());
+    // The unfinished pretraining is filed with its log so far but no encoder: it is not the pretrained one.
+    let filed_pretrain = results.join("dial-turn").join(pretrain.strip_prefix("dial-turn").unwrap());
+    assert!(filed_pretrain.join("metrics.jsonl.gz").is_file() && !filed_pretrain.join("encoder.safetensors").exists());
+
+    // What goes back, each in a call of its own, in pieces with their checksum; a method with nothing is named.
+    let back = |what: &str| {
+        let got = dir.join(format!("back-{what}"));
+        let o = device(&first, &["protocol-return", what], &[("RUNS", &runs), ("OUT", &got)]);
+        assert!(o.status.success(), "{}", text(&o));
+        got
+    };
+    // Pieces of a quarter of the checkpoint (xz shrinks floats little): several to join.
+    let quarter = std::fs::metadata(runs.join(pretrain).join("last.safetensors")).unwrap().len() / 4;
+    let mut c = device_gpu(&first, &["protocol-return", "pretrain"]);
+    c.env("RUNS", &runs).env("OUT", dir.join("back-pretrain")).env("PIECE_BYTES", quarter.to_string());
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let pieces = std::fs::read_dir(dir.join("back-pretrain"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("resume-pretrain.tar.xz.part"))
+        .count();
+    assert!(pieces >= 2, "{}", text(&o));
+    assert!(text(&o).contains("last.safetensors") && !text(&o).contains("best.safetensors"), "{}", text(&o));
+    let demos = back("demos");
+    let o = device(&first, &["protocol-return", "pretrain", "dynamo3d"], &[("RUNS", &runs), ("OUT", &dir)]);
+    assert!(!o.status.success() && text(&o).contains("nothing to return"), "{}", text(&o));
+
+    // Here: joined and checked into .device/ (a damaged piece is refused by name), then unpacked on the next
+    // machine as its setup does.
+    let bad = dir.join("back-bad");
+    assert!(Command::new("cp").arg("-r").arg(&demos).arg(&bad).status().unwrap().success());
+    std::fs::write(bad.join("resume-demos.tar.xz.part00"), "not the demos").unwrap();
+    let o = device(&next, &["protocol-carry", bad.to_str().unwrap()], &[]);
+    assert!(!o.status.success() && text(&o).contains("do not match its checksum"), "{}", text(&o));
+    let pieces_dir = dir.join("back-pretrain");
+    let o = device(&next, &["protocol-carry", pieces_dir.to_str().unwrap(), demos.to_str().unwrap()], &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let carried = [".device/resume-pretrain.tar.xz", ".device/resume-demos.tar.xz"];
+    assert!(carried.iter().all(|f| next.join(f).is_file()), "{}", text(&o));
+    // Larger than a call beside the tree, the checkpoint's archive is cut by `fit` and joined as setup does.
+    let archive = next.join(".device/resume-pretrain.tar.xz");
+    let whole = std::fs::read(&archive).unwrap();
+    std::fs::write(next.join(".device/parts.sha256"), "").unwrap();
+    let mut c = device_gpu(&next, &["fit"]);
+    let room = (whole.len() / 2 + 1).to_string();
+    c.env("CALL_BYTES", &room).env("TREE_BYTES", "0");
+    let o = c.output().unwrap();
+    assert!(o.status.success() && text(&o).contains("cut resume-pretrain.tar.xz"), "{}", text(&o));
+    assert!(!archive.exists());
+    std::fs::create_dir_all(next.join(".device-joined")).unwrap();
+    let name = "resume-pretrain.tar.xz";
+    let joined = format!(".device-joined/{name}");
+    let o = device(&next, &["join", name, &format!("{name}.part"), &joined], &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(std::fs::read(next.join(&joined)).unwrap(), whole);
+    // Carried again (a later machine's return of the same name), it replaces the pieces `fit` cut, and a
+    // whole copy `fit` moved into a part folder: setup would unpack every copy it finds.
+    let parts = next.join(".device-p9");
+    std::fs::create_dir_all(&parts).unwrap();
+    std::fs::write(parts.join("resume-demos.tar.xz"), "an older carry").unwrap();
+    let o = device(&next, &["protocol-carry", pieces_dir.to_str().unwrap(), demos.to_str().unwrap()], &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let left = |name: &str| walk(&next).iter().filter(|p| p.to_string_lossy().contains(name)).count();
+    assert_eq!((left("resume-pretrain.tar.xz"), left("resume-demos.tar.xz")), (2, 1), "{:?}", walk(&next));
+    let runs = next.join("runs");
+    let o = device(&next, &["resume"], &[("RUNS", &runs)]);
+    assert!(o.status.success() && text(&o).contains("protocol state from"), "{}", text(&o));
+    assert!(runs.join("demos/dial-turn.mcap").is_file() && runs.join(pretrain).join("last.safetensors").is_file());
+    assert!(!runs.join(pretrain).join("best.safetensors").exists());
+
+    // The next machine: DP3 left out, AFRO's pretraining goes on from its first epoch, then its policy.
+    let logs = protocol(&runs, &[("DP3", "0")]);
+    assert!(logs.contains("dp3 left out") && logs.contains("afro done (exit 0)"), "{logs}");
+    assert!(logs.contains("report (exit 0)") && !runs.join("dial-turn/dp3").exists(), "{logs}");
+    let meta = Checkpoint::read_meta(&runs.join(pretrain).join("last.safetensors")).unwrap();
+    assert_eq!((meta.epoch, meta.extra.get("done").map(String::as_str)), (2, Some("true")));
+    // The first epoch's records are the first machine's, as written there (their measured rates differ in a
+    // run that trains it again): only the second epoch was trained here.
+    let log = read(&runs.join(pretrain).join("metrics.jsonl"));
+    assert!(log.starts_with(&log_before) && log.len() > log_before.len(), "{log_before}\n---\n{log}");
+    let records: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(records[records_before..].iter().all(|r| r["epoch"] == 1), "{records:?}");
+    let out = next.join("out");
+    let o = device(&next, &["protocol-wait", "0"], &[("RUNS", &runs), ("OUT", &out)]);
+    assert!(o.status.success(), "{}", text(&o));
+    let said = file(&out.join("runs.tgz"), "CPU test, next machine");
+    assert!(said.contains("beside dp3/seed0 filed before"), "{said}");
+    let task = results.join("dial-turn");
+    for method in ["afro", "dp3"] {
+        let evals = afro_training::policy::read_evaluations(&task.join(method).join("seed0/policy/eval.jsonl"));
+        assert_eq!(evals.unwrap().len(), 2, "{method}");
+    }
+    assert_eq!(read(&task.join("machine.txt")).trim(), "CPU test, first machine");
+    assert_eq!(read(&task.join("machine-afro.txt")).trim(), "CPU test, next machine");
+    assert!(read(&task.join("logs-afro/protocol.log")).contains("dp3 left out"));
+    let report = read(&results.join("report.md"));
+    assert!(report.contains("| afro |") && report.contains("| dp3 |"), "{report}");
+    // The first piece filed again leaves the finished pretraining as it is.
+    assert!(filed_pretrain.join("encoder.safetensors").is_file());
+    let said = file(&first.join("out/runs.tgz"), "CPU test, first machine again");
+    assert!(said.contains("pretrain-afro/seed0 kept as filed"), "{said}");
+    assert!(filed_pretrain.join("encoder.safetensors").is_file() && task.join("afro/seed0/summary.json").is_file());
+    let _ = std::fs::remove_dir_all(dir);
 }

@@ -56,6 +56,12 @@ fn bad_inputs_give_one_clear_error() {
     assert_eq!(o.status.code(), Some(1));
     assert!(text(&o).contains("has no input `label`"), "{}", text(&o));
 
+    for bad in ["-1", "soon", "inf", "1e30"] {
+        let o = afro(&["pretrain", &format!("--max-seconds={bad}")]);
+        assert_eq!(o.status.code(), Some(2), "{bad}");
+        assert!(text(&o).contains(&format!("`{bad}` is not a number of seconds")), "{}", text(&o));
+    }
+
     let o = afro(&["no-such-command"]);
     assert_eq!(o.status.code(), Some(2));
 }

@@ -112,8 +112,32 @@ fn report_args(dirs: &[PathBuf], out: &std::path::Path) -> afro_report::cli::Arg
     <Report as clap::Parser>::parse_from(argv).args
 }
 
-pub fn pretrain(a: StageArgs) -> anyhow::Result<()> {
-    let s = a.select()?;
+#[derive(clap::Args, Debug)]
+pub struct PretrainArgs {
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Stop at the first epoch end after this many seconds, `last.safetensors` saved there; the process then
+    /// exits with code 75 (EX_TEMPFAIL) and the same command resumes it (on another machine too, with the
+    /// stage's folder and the demos carried over).
+    #[arg(long, value_parser = non_negative_seconds)]
+    pub max_seconds: Option<f64>,
+}
+
+fn non_negative_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        // (A duration's range: `1e20` would overflow it.)
+        Ok(v) if v >= 0.0 && std::time::Duration::try_from_secs_f64(v).is_ok() => Ok(v),
+        _ => Err(format!("`{s}` is not a number of seconds (0 or more)")),
+    }
+}
+
+/// A stage that stopped at its time limit with its state saved: not a failure, but not done (exit code 75).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct StoppedAtLimit(pub String);
+
+pub fn pretrain(a: PretrainArgs) -> anyhow::Result<()> {
+    let s = a.stage.select()?;
     let m = s.cfg.method_config(&s.method)?;
     anyhow::ensure!(
         m.pretrain != afro_training::config::Pretraining::None,
@@ -121,12 +145,24 @@ pub fn pretrain(a: StageArgs) -> anyhow::Result<()> {
         s.method
     );
     let data = demos_of(&s.cfg, &s.task)?;
-    with_backend(|py| {
-        let out = afro_training::run::ensure_pretrain(py, &s.cfg, &data, m.pretrain, s.seed, a.config.quiet)?
+    let limit = a.max_seconds.map(std::time::Duration::from_secs_f64);
+    let quiet = a.stage.config.quiet;
+    let out =
+        with_backend(|py| afro_training::run::pretrain_within(py, &s.cfg, &data, m.pretrain, s.seed, quiet, limit))?
             .expect("pretraining method");
-        println!("pretrained encoder: {} ({:.0} s)", out.0.display(), out.1);
-        Ok(())
-    })
+    if !out.finished {
+        let epochs = s.cfg.pretrain.epochs;
+        return Err(StoppedAtLimit(format!(
+            "pretraining stopped at its time limit after step {} ({:.0} s in all, of {epochs} epochs): {} resumes \
+             with the same command",
+            out.steps,
+            out.seconds,
+            out.checkpoint.display()
+        ))
+        .into());
+    }
+    println!("pretrained encoder: {} ({:.0} s)", out.checkpoint.display(), out.seconds);
+    Ok(())
 }
 
 pub fn train_policy(a: StageArgs) -> anyhow::Result<()> {

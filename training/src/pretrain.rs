@@ -43,6 +43,8 @@ pub struct Outcome {
     pub seconds: f64,
     pub steps: u64,
     pub final_loss: f64,
+    /// All `pretrain.epochs` done (false: stopped at a time limit, `last.safetensors` resumes it).
+    pub finished: bool,
 }
 
 /// The objective as the pipeline runs it: the dataset's point count, everything else from the config.
@@ -117,6 +119,7 @@ pub fn run(
     seed: u64,
     dir: &Path,
     quiet: bool,
+    limit: Option<std::time::Duration>,
 ) -> anyhow::Result<Outcome> {
     let p = &cfg.pretrain;
     let describe = afro_lowering::error::py_error(py);
@@ -135,7 +138,8 @@ pub fn run(
     if let Start::Done(meta) = &start {
         let seconds = meta.number("seconds").unwrap_or(0.0);
         let final_loss = meta.number("final_loss").unwrap_or(f64::NAN);
-        return Ok(Outcome { checkpoint: dir.join("last.safetensors"), seconds, steps: meta.step, final_loss });
+        let checkpoint = dir.join("last.safetensors");
+        return Ok(Outcome { checkpoint, seconds, steps: meta.step, final_loss, finished: true });
     }
 
     let held_out = demos.without_last(p.holdout_episodes)?;
@@ -201,6 +205,9 @@ pub fn run(
             (started, seconds_before),
         ),
         best,
+        // A limit past what the clock can hold is no limit.
+        deadline: limit.and_then(|l| started.checked_add(l)),
+        stopped: false,
     };
     let spec = stage::LoopSpec {
         seed,
@@ -219,6 +226,7 @@ pub fn run(
         seconds: hooks.checkpoints.seconds(),
         steps: end.step,
         final_loss: end.last_loss,
+        finished: !hooks.stopped,
     })
 }
 
@@ -243,6 +251,9 @@ struct PretrainHooks<'a, 'py> {
     checkpoint_every: u64,
     checkpoints: stage::StageCheckpoints<'a>,
     best: f64,
+    /// Past it, the loop stops at the next epoch end (saving `last.safetensors` there), unless that is the last.
+    deadline: Option<Instant>,
+    stopped: bool,
 }
 
 impl<'py> PretrainHooks<'_, 'py> {
@@ -304,7 +315,8 @@ impl<'py> stage::StageHooks<'py> for PretrainHooks<'_, 'py> {
             let extra = vec![("epoch_loss", end.mean_loss.to_string())];
             self.checkpoints.save("best.safetensors", (end.step, end.done), extra, end.params, None)?;
         }
-        if end.done.is_multiple_of(self.checkpoint_every) || end.done == self.epochs {
+        self.stopped = end.done < self.epochs && self.deadline.is_some_and(|d| Instant::now() >= d);
+        if end.done.is_multiple_of(self.checkpoint_every) || end.done == self.epochs || self.stopped {
             let extra = vec![
                 ("best_loss", self.best.to_string()),
                 ("seconds", self.checkpoints.seconds().to_string()),
@@ -315,5 +327,9 @@ impl<'py> stage::StageHooks<'py> for PretrainHooks<'_, 'py> {
             self.checkpoints.save("last.safetensors", at, extra, end.params, Some(end.opt_state))?;
         }
         Ok(())
+    }
+
+    fn stop(&self) -> bool {
+        self.stopped
     }
 }

@@ -94,14 +94,30 @@ pub fn ensure_pretrain(
     seed: u64,
     quiet: bool,
 ) -> anyhow::Result<Option<(PathBuf, f64)>> {
+    let out = pretrain_within(py, cfg, data, kind, seed, quiet, None)?;
+    Ok(out.map(|o| (o.checkpoint, o.seconds)))
+}
+
+/// [`ensure_pretrain`] that stops at the first epoch end past `limit` of this call (`afro pretrain
+/// --max-seconds`: a machine held for a while saves where it got, and the next one resumes there); the outcome
+/// says whether the stage finished.
+pub fn pretrain_within(
+    py: Python<'_>,
+    cfg: &RunConfig,
+    data: &TaskDemos,
+    kind: Pretraining,
+    seed: u64,
+    quiet: bool,
+    limit: Option<std::time::Duration>,
+) -> anyhow::Result<Option<crate::pretrain::Outcome>> {
     let (task, demos, demos_path) = (data.task.as_str(), &data.demos, data.path.as_path());
     match kind {
         Pretraining::None => Ok(None),
         _ => {
             let dir = cfg.pretrain_dir(task, kind, seed);
-            let out = crate::pretrain::run(py, cfg, kind, demos, demos_path, seed, &dir, quiet)
+            let out = crate::pretrain::run(py, cfg, kind, demos, demos_path, seed, &dir, quiet, limit)
                 .with_context(|| format!("pretraining {task} (seed {seed}) in {}", dir.display()))?;
-            Ok(Some((out.checkpoint, out.seconds)))
+            Ok(Some(out))
         }
     }
 }

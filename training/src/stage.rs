@@ -348,6 +348,10 @@ pub trait StageHooks<'py> {
     fn log_fields(&self, _record: &mut Map<String, Value>) {}
     /// After each epoch, with the state the loop holds; the clock of the logged rate restarts after it.
     fn end_epoch(&mut self, end: EpochEnd<'_, 'py>) -> anyhow::Result<()>;
+    /// Whether the loop ends after this epoch, before `epochs` (a time limit; the stage saved its state).
+    fn stop(&self) -> bool {
+        false
+    }
 }
 
 /// The state at the end of an epoch.
@@ -463,6 +467,10 @@ where
         let end =
             EpochEnd { done: epoch + 1, step, params: &params, opt_state: &opt_state, mean_loss, last_loss, bar: &bar };
         hooks.end_epoch(end)?;
+        if hooks.stop() {
+            bar.abandon();
+            return Ok(LoopEnd { step, last_loss });
+        }
         throughput.restart(); // checkpoints and evaluations are not training
     }
     bar.finish();
