@@ -148,7 +148,7 @@ pub fn pretrain(a: PretrainArgs) -> anyhow::Result<()> {
     let limit = a.max_seconds.map(std::time::Duration::from_secs_f64);
     let quiet = a.stage.config.quiet;
     let out =
-        with_backend(|py| afro_training::run::pretrain_within(py, &s.cfg, &data, m.pretrain, s.seed, quiet, limit))?
+        with_backend(|py| afro_training::run::ensure_pretrain(py, &s.cfg, &data, m.pretrain, s.seed, quiet, limit))?
             .expect("pretraining method");
     if !out.finished {
         let epochs = s.cfg.pretrain.epochs;

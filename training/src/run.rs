@@ -85,23 +85,10 @@ impl TaskDemos {
     }
 }
 
-/// Pretraining of the task for `seed` (None for methods without pretraining): the checkpoint and seconds.
+/// Pretraining of the task for `seed` (None for methods without pretraining). With `limit` it stops at the first
+/// epoch end past that much of this call (`afro pretrain --max-seconds`: a machine held for a while saves where
+/// it got, and the next one resumes there); the outcome says whether the stage finished.
 pub fn ensure_pretrain(
-    py: Python<'_>,
-    cfg: &RunConfig,
-    data: &TaskDemos,
-    kind: Pretraining,
-    seed: u64,
-    quiet: bool,
-) -> anyhow::Result<Option<(PathBuf, f64)>> {
-    let out = pretrain_within(py, cfg, data, kind, seed, quiet, None)?;
-    Ok(out.map(|o| (o.checkpoint, o.seconds)))
-}
-
-/// [`ensure_pretrain`] that stops at the first epoch end past `limit` of this call (`afro pretrain
-/// --max-seconds`: a machine held for a while saves where it got, and the next one resumes there); the outcome
-/// says whether the stage finished.
-pub fn pretrain_within(
     py: Python<'_>,
     cfg: &RunConfig,
     data: &TaskDemos,
@@ -138,7 +125,7 @@ pub fn run_one(
     let m = cfg.method_config(method)?;
     let run_dir = cfg.run_dir(task, method, seed);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let pre = ensure_pretrain(py, cfg, data, m.pretrain, seed, quiet)?;
+    let pre = ensure_pretrain(py, cfg, data, m.pretrain, seed, quiet, None)?.map(|o| (o.checkpoint, o.seconds));
     let mut stages = BTreeMap::new();
     stages.insert("demos", data.seconds);
     if let Some((ck, secs)) = &pre {
