@@ -136,17 +136,22 @@ place_parts() {
   ls -la .device-p*
 }
 # Whether a policy checkpoint keeps its optimised parameters beside the moving average (`params/online.NAME`,
-# training/src/policy_ema.rs), read from the safetensors header: 8 bytes of length, then JSON.
-holds_online_parameters() {
-  python3 -c 'import json, struct, sys
-f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]
-sys.exit(0 if any(k.startswith("params/online.") for k in json.loads(f.read(n))) else 1)' "$1"
-}
+# training/src/policy_ema.rs), from the header.
+holds_online_parameters() { header_says "$1" 'any(k.startswith("params/online.") for k in h)'; }
 # Whether a checkpoint's stage finished (its metadata's `done`, training/src/pretrain.rs), from the header.
-checkpoint_done() {
+checkpoint_done() { header_says "$1" 'h.get("__metadata__", {}).get("done") == "true"'; }
+# header_says FILE EXPR: whether the Python expression EXPR holds of a safetensors file's header `h` (a dict of
+# tensor names and `__metadata__`), read alone: 8 bytes of length, then JSON.
+header_says() {
   python3 -c 'import json, struct, sys
-f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]
-sys.exit(0 if json.loads(f.read(n)).get("__metadata__", {}).get("done") == "true" else 1)' "$1"
+f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]; h = json.loads(f.read(n))
+sys.exit(0 if eval(sys.argv[2]) else 1)' "$1" "$2"
+}
+# The pieces of an earlier cut of NAME (`fit`), in .device or a part folder, and their checksum line: a new
+# whole copy replaces them.
+forget_pieces() {
+  sed -i "/  $1\$/d" .device/parts.sha256 2>/dev/null || true
+  find .device .device-p[0-9]* -maxdepth 1 -name "$1.part*" -delete 2>/dev/null || true
 }
 # Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
@@ -282,8 +287,7 @@ case $what in
         case $base in
           *.part[0-9]*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
         esac
-        sed -i "/  $base\$/d" .device/parts.sha256
-        find .device .device-p[0-9]* -maxdepth 1 -name "$base.part*" -delete 2>/dev/null || true
+        forget_pieces "$base"
         (cd .device && sha256sum "$base") >> .device/parts.sha256
         split -b "$budget" -d "$file" "$file.part" && rm "$file"
         echo "cut $base ($size bytes) in pieces of $budget"
@@ -581,8 +585,8 @@ PY
         fi
         # It replaces an earlier carry of the same name, whole (`fit` may have moved it into a part folder) or
         # in pieces: setup would unpack every copy it finds.
-        find .device-p[0-9]* -maxdepth 1 \( -name "$name" -o -name "$name.part*" \) -delete 2>/dev/null || true
-        sed -i "/  $name\$/d" .device/parts.sha256 2>/dev/null || true
+        find .device-p[0-9]* -maxdepth 1 -name "$name" -delete 2>/dev/null || true
+        forget_pieces "$name"
         mv ".device/$name.joining" ".device/$name"
         echo ".device/$name: $(tar -tJf ".device/$name" | grep -c -v '/$') files from $d"
       done

@@ -4,7 +4,7 @@
 #   [CONFIG=configs/paper.toml] [PRETRAINED="afro"] device-protocol.sh TASK RUNS_DIR [-s KEY=VALUE ...]
 # PRETRAINED lists the methods with a pretraining (afro, dynamo3d, point-mae, pointdif, ...): each one's
 # pretraining then policy runs as its own process beside DP3's; the card's memory is shared out evenly. The
-# report run at the end covers DP3 and the methods that finished.
+# report run at the end covers the methods that finished, DP3 among them when it did.
 # A protocol longer than a machine's lease (Adroit's 100 demos) runs in pieces: PRETRAIN_SECONDS=S stops each
 # pretraining at its first epoch end after S seconds (saved; no policy then), `device-gpu.sh protocol-return`
 # brings its folder and the demos back, and on the next machine (`protocol-carry` here, `setup` there) DP3=0
@@ -38,7 +38,6 @@ pids=()
 for m in "${pretrained[@]}"; do
   (
     stamp "$m: pretraining"
-    # (--method last: `device-gpu.sh stop METHOD` finds the process by its command line's end.)
     python3 -m afro pretrain "${cfg[@]}" ${PRETRAIN_SECONDS:+--max-seconds "$PRETRAIN_SECONDS"} --method "$m" \
       > "$runs/$m.log" 2>&1
     code=$?

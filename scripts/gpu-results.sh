@@ -21,6 +21,8 @@ done | sort -u)
 [ -n "$found" ] || { echo "no finished run in $tgz" >&2; exit 1; }
 # A protocol that stopped before its report run has no run.toml: a single task is then its task.
 if [ -z "$protocol_task" ] && [ "$(echo "$found" | wc -l)" -eq 1 ]; then protocol_task=$found; fi
+# A task folder's METHOD/seedN folders, one a line (none for a folder that is not there).
+seed_folders() { (cd "$1" 2>/dev/null && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' | sort -u); }
 for task in $found; do
   if [ "$task" != "$protocol_task" ] && [ -d "$docs/$task" ]; then
     echo "$task: kept as filed before (this archive's logs are $protocol_task's)"; continue
@@ -30,7 +32,7 @@ for task in $found; do
   # of its seeds; a protocol that ran in pieces (DP3 on one machine, AFRO's resumed pretraining and policy on the
   # next: device-protocol.sh's DP3=0) adds its methods beside those filed with the same seed, under names of its
   # methods.
-  pairs=$(cd "$tmp/$task" && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' | sort -u)
+  pairs=$(seed_folders "$tmp/$task")
   # A pretraining the archive holds unfinished (no encoder: a first piece's, stopped at PRETRAIN_SECONDS) does
   # not replace one filed finished.
   for p in $pairs; do
@@ -40,12 +42,13 @@ for task in $found; do
       fi ;;
     esac
   done
-  pairs=$(cd "$tmp/$task" && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' | sort -u)
+  pairs=$(seed_folders "$tmp/$task")
   seeds=$(echo "$pairs" | sed 's|.*/||' | sort -u)
   # (grep -F takes each line of a list as a pattern.)
-  others=$(cd "$docs/$task" 2>/dev/null && find . -mindepth 2 -maxdepth 2 -type d -name 'seed*' | sed 's|^\./||' \
-    | sort -u | grep -vxF "$pairs" || true)
-  beside=$(echo "$others" | grep -E "/($(echo $seeds | tr ' ' '|'))\$" || true)
+  others=$(seed_folders "$docs/$task" | grep -vxF "$pairs" || true)
+  # A folder of one of the archive's seeds.
+  of_seeds="/($(echo $seeds | tr ' ' '|'))\$"
+  beside=$(echo "$others" | grep -E "$of_seeds" || true)
   sfx=
   if [ -z "$others" ]; then
     rm -rf "${docs:?}/$task" && mkdir -p "$docs/$task"
@@ -53,7 +56,7 @@ for task in $found; do
     if [ -n "$beside" ]; then
       sfx=-$(echo "$pairs" | sed 's|/.*||' | { grep -v '^pretrain-' || true; } | sort -u | tr '\n' '-' | sed 's/-$//')
       # Beside other seeds too, the seed goes in the names (a second seed's second piece is not the first's).
-      if echo "$others" | grep -vqE "/($(echo $seeds | tr ' ' '|'))\$"; then sfx=$sfx-$(echo $seeds | tr ' ' '-'); fi
+      if echo "$others" | grep -vqE "$of_seeds"; then sfx=$sfx-$(echo $seeds | tr ' ' '-'); fi
       echo "$task: $(echo $pairs) beside $(echo $beside) filed before"
     else
       sfx=-$(echo $seeds | tr ' ' '-')
