@@ -147,11 +147,12 @@ header_says() {
 f = open(sys.argv[1], "rb"); n = struct.unpack("<Q", f.read(8))[0]; h = json.loads(f.read(n))
 sys.exit(0 if eval(sys.argv[2]) else 1)' "$1" "$2"
 }
-# The pieces of an earlier cut of NAME (`fit`), in .device or a part folder, and their checksum line: a new
-# whole copy replaces them.
+# The pieces of an earlier cut of NAME (`fit`), in .device or a part folder, their checksum line, and a whole
+# earlier copy moved into a part folder: the new whole copy in .device replaces them all.
 forget_pieces() {
   sed -i "/  $1\$/d" .device/parts.sha256 2>/dev/null || true
   find .device .device-p[0-9]* -maxdepth 1 -name "$1.part*" -delete 2>/dev/null || true
+  find .device-p[0-9]* -maxdepth 1 -name "$1" -delete 2>/dev/null || true
 }
 # Joins one archive's parts (PREFIX00, PREFIX01, ... in whichever .device-p* folders they came) into OUT and
 # checks it against the checksum pack wrote, so a missing or stale part is named instead of failing in tar.
@@ -281,13 +282,18 @@ case $what in
       [ -n "$line" ] || { echo "what fit leaves in .device (parts.sha256, experts/: $(folder_bytes .device) bytes) is over a call's room ($budget bytes)" >&2; exit 1; }
       size=${line%% *} file=${line#* }
       base=$(basename "$file")
+      # An earlier copy of a whole file's name (whole in a part folder, or cut) would reach setup beside it; the
+      # pieces of this loop's own cuts move on as they are.
+      case $base in
+        *.part[0-9]*) ;;
+        *) forget_pieces "$base" ;;
+      esac
       if [ "$size" -gt "$budget" ]; then
         # Larger than a call (an XLA cache, the wheel): cut in pieces, its checksum beside the parts' so setup
-        # checks the join; an earlier cut of the same name is replaced.
+        # checks the join.
         case $base in
           *.part[0-9]*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
         esac
-        forget_pieces "$base"
         (cd .device && sha256sum "$base") >> .device/parts.sha256
         split -b "$budget" -d "$file" "$file.part" && rm "$file"
         echo "cut $base ($size bytes) in pieces of $budget"
@@ -585,7 +591,6 @@ PY
         fi
         # It replaces an earlier carry of the same name, whole (`fit` may have moved it into a part folder) or
         # in pieces: setup would unpack every copy it finds.
-        find .device-p[0-9]* -maxdepth 1 -name "$name" -delete 2>/dev/null || true
         forget_pieces "$name"
         mv ".device/$name.joining" ".device/$name"
         echo ".device/$name: $(tar -tJf ".device/$name" | grep -c -v '/$') files from $d"

@@ -672,6 +672,16 @@ fn fit_moves_what_does_not_fit_a_call_into_part_folders_and_cut_files_join_back(
     assert!(o.status.success() && text(&o).contains("cut blocks.mcap (2100 bytes)"), "{}", text(&o));
     joins_to("blocks.mcap", "blocks.mcap.part", &recording);
     let cache = newer;
+    // A newer wheel moves whole as the first did; the older copy in its part folder goes, or setup would find
+    // two wheels of one name.
+    let newer_wheel = noise(1_400, 8);
+    std::fs::write(dir.join(".device/afro-0.1.0-cp311-abi3-manylinux_2_34_x86_64.whl"), &newer_wheel).unwrap();
+    let o = run(&["fit"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let wheels: Vec<PathBuf> = walk(&dir).into_iter().filter(|p| p.to_string_lossy().ends_with(".whl")).collect();
+    assert_eq!(wheels.len(), 1, "{wheels:?}");
+    assert_eq!(std::fs::read(&wheels[0]).unwrap(), newer_wheel);
+    let wheel = newer_wheel;
 
     // repart: what fit moved comes back into .device whole (the pieces joined, their checksums gone, for fit to
     // cut anew), and the parts rejoin.
