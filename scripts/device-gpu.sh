@@ -353,8 +353,11 @@ case $what in
     # the first compiles.
     for c in $(device_files warp-cache.tar.xz); do mkdir -p .device-experts && tar -C .device-experts -xJf "$c"; done
     for c in $(device_files 'jax-cache*.tar.xz'); do mkdir -p .device-home && tar -C .device-home -xJf "$c"; done
-    # Warp's kernels of the MetaWorld tasks (pack's warp-mw-all), where the protocol's processes look for them.
-    for c in $(device_files 'warp-mw-*.tar.xz'); do mkdir -p .device-warp && tar -C .device-warp -xJf "$c"; done
+    # Warp's kernels of the MetaWorld tasks (pack's warp-mw-all) and those a protocol compiled on an earlier
+    # machine (protocol-wait's warp-protocol.tar.xz: the Adroit renderer's), where the protocol's processes look.
+    for c in $(device_files 'warp-mw-*.tar.xz') $(device_files 'warp-protocol-*.tar.xz'); do
+      mkdir -p .device-warp && tar -C .device-warp -xJf "$c"
+    done
     for c in $(device_files adroit-assets.tar.xz); do tar -C "$SITE" -xJf "$c"; done
     # Expert runs an earlier machine returned (experts-wait's TASK.tar, put in .device/experts/, or in
     # .device/experts-NAME/ for the runs of EX=.device-experts-NAME): experts-start then resumes them, so
@@ -532,7 +535,9 @@ PY
     if [ "${CACHES:-0}" = 1 ]; then
       # XLA's executables and Warp's kernels, for a later machine of the same kind to start warm.
       return_archive jax-cache.tar.xz -C "$PWD/.device-home" jax-cache
-      return_archive warp-protocol.tar.xz -C "$PWD" .device-warp
+      # Laid out as pack's warp-mw-all (relative to .device-warp): carried here as
+      # .device/warp-protocol-NAME.tar.xz (after `trim` of its unpacked copy), setup unpacks it where it came from.
+      return_archive warp-protocol.tar.xz -C "$PWD/.device-warp" .
     fi
     ls -la "$OUT"
     ;;
