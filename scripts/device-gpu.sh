@@ -282,18 +282,16 @@ case $what in
       [ -n "$line" ] || { echo "what fit leaves in .device (parts.sha256, experts/: $(folder_bytes .device) bytes) is over a call's room ($budget bytes)" >&2; exit 1; }
       size=${line%% *} file=${line#* }
       base=$(basename "$file")
-      # An earlier copy of a whole file's name (whole in a part folder, or cut) would reach setup beside it; the
-      # pieces of this loop's own cuts move on as they are.
+      # The pieces of this loop's own cuts move on as they are (one larger than a call is an earlier cut's);
+      # of a whole file, an earlier copy of its name (whole in a part folder, or cut) would reach setup beside it.
       case $base in
-        *.part[0-9]*) ;;
+        *.part[0-9]*)
+          [ "$size" -gt "$budget" ] && { echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1; } ;;
         *) forget_pieces "$base" ;;
       esac
       if [ "$size" -gt "$budget" ]; then
         # Larger than a call (an XLA cache, the wheel): cut in pieces, its checksum beside the parts' so setup
         # checks the join.
-        case $base in
-          *.part[0-9]*) echo "$base is a piece of an earlier cut: run repart first" >&2; exit 1 ;;
-        esac
         (cd .device && sha256sum "$base") >> .device/parts.sha256
         split -b "$budget" -d "$file" "$file.part" && rm "$file"
         echo "cut $base ($size bytes) in pieces of $budget"
