@@ -224,6 +224,11 @@ impl PolicyEvaluator {
         })
     }
 
+    /// The Python evaluator (`afro_loops.evaluate.PolicyEvaluator`), for benchmarks that time its parts.
+    pub fn python<'py>(&self, py: Python<'py>) -> &Bound<'py, PyAny> {
+        self.inner.bind(py)
+    }
+
     /// `episodes` of `seed` under the policy, `batch` at a time. `norm`: a dict {"point_cloud", "agent_pos",
     /// "action"} of (scale, offset) or None, normalised = x * scale + offset.
     pub fn evaluate(

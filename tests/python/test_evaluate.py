@@ -293,3 +293,26 @@ def test_chunk_tail_counts_a_transient_success_only_on_the_last_obs_steps_of_a_c
 def test_unknown_success_steps_is_refused_with_the_known_ones():
     with pytest.raises(ValueError, match="chunk_tail"):
         PolicyEvaluator(TASK, 1, points=0, success_steps="last")
+
+
+def test_bench_parts_run_each_piece_and_the_zero_policy_executes_zeros(ev):
+    """`afro bench eval`'s timer: its zero-cost policy executes zero actions of the evaluation's shape, and each
+    part runs the evaluator it names (the policy acts in the evaluation's two runs and the calls-alone part's
+    two, one call per chunk of the 18 steps: 8, 8 and a cut 2)."""
+    from afro_loops import bench  # noqa: E402 (needs the path set above)
+
+    still = bench._still(HORIZON, 4)  # pylint: disable=protected-access
+    out = ev.evaluate(still, params(0), norm(IDENTITY), SEED)
+    assert out["executed_actions"].shape == (BATCH, STEPS, 4)
+    assert not out["executed_actions"].any()
+    physics = PolicyEvaluator(TASK, BATCH, points=0, obs_steps=OBS, horizon=HORIZON, action_steps=ACT,
+                              max_steps=STEPS)
+    CAPTURED.clear()
+    parts = bench.evaluation_parts(ev, physics, act_fn, params(0), norm(IDENTITY), SEED)
+    calls = 3
+    assert (parts["batch"], parts["steps"], parts["calls"]) == (BATCH, STEPS, calls)
+    assert len(CAPTURED) == 4 * calls
+    assert all(pc.shape == (BATCH, OBS, POINTS, 3) for pc, _ in CAPTURED)
+    for part in ("physics", "env_and_render", "evaluation", "policy"):
+        compile_s, run_s = parts[part]
+        assert run_s > 0 and compile_s >= 0, (part, parts[part])

@@ -11,6 +11,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod dataset;
 pub mod demos;
+pub mod eval_parts;
 pub mod expert;
 pub mod features;
 pub mod metrics;

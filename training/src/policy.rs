@@ -476,9 +476,9 @@ impl<'py> stage::StageHooks<'py> for PolicyHooks<'_, 'py> {
 
 /// The acting graph and the evaluation environments of one task, kept for the process: methods whose policy
 /// networks have the same shape (AFRO's frozen encoder and DP3's trained one do) share one compiled rollout.
-struct Acting {
-    act: Model,
-    evaluator: PolicyEvaluator,
+pub(crate) struct Acting {
+    pub(crate) act: Model,
+    pub(crate) evaluator: PolicyEvaluator,
 }
 
 thread_local! {
@@ -487,23 +487,27 @@ thread_local! {
 }
 
 /// What an evaluator is built for, besides the policy network.
-struct ActSettings<'a> {
-    task: &'a str,
-    batch: usize,
-    action_steps: usize,
-    max_steps: Option<usize>,
-    success_steps: afro_envs::evaluate::SuccessSteps,
+pub(crate) struct ActSettings<'a> {
+    pub(crate) task: &'a str,
+    pub(crate) batch: usize,
+    pub(crate) action_steps: usize,
+    pub(crate) max_steps: Option<usize>,
+    pub(crate) success_steps: afro_envs::evaluate::SuccessSteps,
     /// Points the evaluation renders per cloud (None: the training clouds'); the encoder takes any count.
-    points: Option<usize>,
-    frame: afro_envs::PointFrame,
-    scene: afro_envs::Scene,
-    opts: afro_lowering::LowerOptions,
+    pub(crate) points: Option<usize>,
+    pub(crate) frame: afro_envs::PointFrame,
+    pub(crate) scene: afro_envs::Scene,
+    pub(crate) opts: afro_lowering::LowerOptions,
     /// Episodes of a batch are split over its rollout mesh.
-    parallel: &'a afro_lowering::Parallel,
+    pub(crate) parallel: &'a afro_lowering::Parallel,
 }
 
 impl Acting {
-    fn get(py: Python<'_>, s: &ActSettings<'_>, model: &PolicyConfig) -> anyhow::Result<std::rc::Rc<Acting>> {
+    pub(crate) fn get(
+        py: Python<'_>,
+        s: &ActSettings<'_>,
+        model: &PolicyConfig,
+    ) -> anyhow::Result<std::rc::Rc<Acting>> {
         let model = &PolicyConfig { points: s.points.unwrap_or(model.points), ..model.clone() };
         // The acting graph never freezes anything, so the encoder mode is not part of its identity.
         let shape = PolicyConfig { encoder_mode: EncoderMode::Frozen, ..model.clone() };

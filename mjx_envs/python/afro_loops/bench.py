@@ -1,11 +1,14 @@
 """`afro bench envs`: env-steps/s of batched MJX rollouts with point clouds, and the baseline measured in the same
 process: metaworld's own CPU env stepping one environment and producing a depth image per step (mujoco's OpenGL
-renderer when a GL context can be made, else mujoco's C ray caster mj_multiRay over the same 128x128 rays)."""
+renderer when a GL context can be made, else mujoco's C ray caster mj_multiRay over the same 128x128 rays).
+`afro bench eval`: where a closed-loop evaluation's time goes (physics, renders, the policy's calls)."""
 
 from __future__ import annotations
 
 import time
 
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -110,3 +113,66 @@ def expert_success_metaworld(task: str, episodes: int, seed: int = 0, steps: int
                 wins += 1
                 break
     return {"episodes": episodes, "success": wins, "seconds": time.perf_counter() - t0}
+
+
+_STILL: dict = {}  # (horizon, action_dim) -> the zero policy of that shape
+
+
+def _still(horizon: int, action_dim: int):
+    """A policy that costs nothing: zero actions [B, horizon, A] that still read the cloud (a zero times its mean)
+    so XLA cannot drop the renders it would otherwise never use. Cached per shape: `act_fn` is static to the
+    evaluator's jit, so one function object per shape keeps it to one compile."""
+    key = (horizon, action_dim)
+    if key not in _STILL:
+        def act(params, inputs, rng):  # pylint: disable=unused-argument
+            batch = inputs["agent_pos"].shape[0]
+            touch = sum(0.0 * jnp.mean(v) for v in inputs.values())
+            return {"action": jnp.zeros((batch, horizon, action_dim), jnp.float32) + touch}
+        _STILL[key] = act
+    return _STILL[key]
+
+
+
+def _timed(run) -> tuple[float, float]:
+    """(compile s, run s): the first call's time less the second's, and the second's."""
+    t0 = time.perf_counter()
+    run(0)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run(1)
+    again = time.perf_counter() - t0
+    return max(first - again, 0.0), again
+
+
+def evaluation_parts(full, physics, act_fn, params, norm: dict | None = None, seed: int = 0) -> dict:
+    """Where one batch of a closed-loop evaluation spends its time. `full` is the evaluator as the pipeline runs
+    it and `physics` the same task, batch and steps with no clouds (points=0). Timed, each compiled once and then
+    run on the next seed's episodes:
+
+    - physics: the env steps alone (a zero-action policy, no renders), the baseline;
+    - env_and_render: the same with the clouds the policy would see rendered (zero actions);
+    - evaluation: the evaluation itself (the policy's actions);
+    - policy: the policy's calls alone, as many as an episode makes, on fixed inputs of the evaluation's shapes.
+
+    Returns {part: (compile s, run s)} with the batch, steps, policy calls and renders of an episode. `norm` as
+    `PolicyEvaluator.evaluate` takes it (None: identity; the cost does not depend on it). Zero actions move the
+    hand less than a policy's, so contacts (and so physics time) can differ a little."""
+    still = _still(full.horizon, full.action_dim)
+    out = {"batch": full.batch, "steps": full.max_steps, "calls": full.calls,
+           "renders": full.calls * min(full.obs_steps, full.action_steps) + 1}
+    out["physics"] = _timed(lambda s: physics.evaluate(still, params, norm, seed + s))
+    out["env_and_render"] = _timed(lambda s: full.evaluate(still, params, norm, seed + s))
+    out["evaluation"] = _timed(lambda s: full.evaluate(act_fn, params, norm, seed + s))
+    inputs = {"agent_pos": jnp.zeros((full.batch, full.obs_steps, full.agent_pos_dim), jnp.float32)}
+    if full.points > 0:
+        pc = jax.random.normal(jax.random.key(seed), (full.batch, full.obs_steps, full.points, 3), jnp.float32)
+        inputs["point_cloud"] = pc
+
+    @jax.jit
+    def calls(p, x, key):
+        def body(acc, c):
+            return acc + jnp.sum(act_fn(p, x, jax.random.fold_in(key, c))["action"]), None
+        return jax.lax.scan(body, jnp.zeros(()), jnp.arange(full.calls))[0]
+
+    out["policy"] = _timed(lambda s: float(calls(params, inputs, jax.random.key(seed + s))))
+    return out
