@@ -11,7 +11,7 @@
 #     (when .device has grown past a call beside the tree: `device-gpu.sh fit` here first moves its largest files,
 #      cut where larger than a call, into part folders, and says what to carry)
 #     (one folder per call: a call carries at most 64 MiB with the working tree, ~23 MiB)
-#     then device-gpu.sh bench | parallel | protocol TASK | protocol-start TASK (these need the MetaWorld archive)
+#     then device-gpu.sh bench | bench-eval [ARGS] | parallel | protocol TASK | protocol-start TASK (these need the MetaWorld archive)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)
@@ -376,6 +376,13 @@ case $what in
     python3 -c "import mujoco, mujoco.mjx, warp, brax; warp.init(); print('mujoco', mujoco.__version__, 'warp', \
       warp.__version__, 'cuda:', warp.is_cuda_available(), 'cpu (needs the MetaWorld archive):', warp.is_cpu_available())"
     python3 -m afro doctor 2>&1 | tail -20
+    ;;
+  bench-eval)
+    # bench-eval [afro bench eval ARGS]: where one evaluation batch's time goes (default: the door under
+    # configs/adroit.toml), with the carried XLA and Warp caches.
+    nvidia-smi --query-gpu=name,memory.total --format=csv
+    WARP_CACHE_PATH=$PWD/.device-warp python3 -m afro bench eval "${@:2}" 2>&1 | grep -v "$WARP_NOISE" \
+      | tee "$OUT/bench-eval-gpu.txt"
     ;;
   bench)
     {

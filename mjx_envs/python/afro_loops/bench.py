@@ -5,6 +5,7 @@ renderer when a GL context can be made, else mujoco's C ray caster mj_multiRay o
 
 from __future__ import annotations
 
+import sys
 import time
 
 import jax
@@ -160,9 +161,14 @@ def evaluation_parts(full, physics, act_fn, params, norm: dict | None = None, se
     still = _still(full.horizon, full.action_dim)
     out = {"batch": full.batch, "steps": full.max_steps, "calls": full.calls,
            "renders": full.calls * min(full.obs_steps, full.action_steps) + 1}
-    out["physics"] = _timed(lambda s: physics.evaluate(still, params, norm, seed + s))
-    out["env_and_render"] = _timed(lambda s: full.evaluate(still, params, norm, seed + s))
-    out["evaluation"] = _timed(lambda s: full.evaluate(act_fn, params, norm, seed + s))
+    def part(name, run):  # each part as it is measured: a long one cut short still says what it got
+        out[name] = _timed(run)
+        print(f"bench eval: {name}: compile {out[name][0]:.1f} s, run {out[name][1]:.2f} s", file=sys.stderr,
+              flush=True)
+
+    part("physics", lambda s: physics.evaluate(still, params, norm, seed + s))
+    part("env_and_render", lambda s: full.evaluate(still, params, norm, seed + s))
+    part("evaluation", lambda s: full.evaluate(act_fn, params, norm, seed + s))
     inputs = {"agent_pos": jnp.zeros((full.batch, full.obs_steps, full.agent_pos_dim), jnp.float32)}
     if full.points > 0:
         pc = jax.random.normal(jax.random.key(seed), (full.batch, full.obs_steps, full.points, 3), jnp.float32)
@@ -174,5 +180,5 @@ def evaluation_parts(full, physics, act_fn, params, norm: dict | None = None, se
             return acc + jnp.sum(act_fn(p, x, jax.random.fold_in(key, c))["action"]), None
         return jax.lax.scan(body, jnp.zeros(()), jnp.arange(full.calls))[0]
 
-    out["policy"] = _timed(lambda s: float(calls(params, inputs, jax.random.key(seed + s))))
+    part("policy", lambda s: float(calls(params, inputs, jax.random.key(seed + s))))
     return out
