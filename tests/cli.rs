@@ -145,6 +145,7 @@ fn env_commands_reject_unknown_tasks_before_starting_python() {
         &["demos", "--task", "pushh", "--out", "/tmp/afro-never"][..],
         &["fidelity", "--tasks", "push,sweeep", "--out", "/tmp/afro-never"][..],
         &["bench", "envs", "--task", "door"][..],
+        &["bench", "eval", "configs/adroit.toml", "--task", "door"][..],
     ] {
         let o = afro(args);
         assert_eq!(o.status.code(), Some(1), "{args:?}: {}", text(&o));

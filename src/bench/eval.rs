@@ -1,5 +1,5 @@
 //! `afro bench eval`: where one batch of a closed-loop evaluation spends its time. The baseline is the same
-//! batch's env steps alone (zero actions, no clouds), timed in the same process; the clouds the policy sees and
+//! batch's env steps alone (random actions, no clouds), timed in the same process; the clouds the policy sees and
 //! the policy's calls are what the evaluation adds to it.
 
 use crate::cmd::{device_kind, with_python};
@@ -42,7 +42,9 @@ fn row(what: &str, t: Timed, base: f64, whole: f64) -> String {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = RunConfig::load(&a.config, &a.set)?;
     let task = a.task.clone().unwrap_or_else(|| cfg.tasks[0].clone());
+    afro_envs::registry::find_simulated(&task)?;
     let batch = a.batch.unwrap_or(cfg.policy.eval_batch.min(cfg.policy.eval_episodes));
+    anyhow::ensure!(batch > 0 && a.steps != Some(0), "--batch and --steps must be positive");
     with_python(|py| {
         let kind = device_kind(py)?;
         let parts = evaluation_parts(py, &cfg, &task, batch, a.steps, a.seed)?;
@@ -58,8 +60,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let (base, whole) = (parts.physics.run_s, parts.evaluation.run_s);
         println!("\n| part | compile s | run s | vs physics | of the evaluation |");
         println!("|---|---|---|---|---|");
-        println!("{}", row("physics alone (zero actions, no clouds)", parts.physics, base, whole));
-        println!("{}", row("physics + clouds (zero actions)", parts.env_and_render, base, whole));
+        println!("{}", row("physics alone (random actions, no clouds)", parts.physics, base, whole));
+        println!("{}", row("physics + clouds (random actions)", parts.env_and_render, base, whole));
         println!("{}", row("the evaluation (policy acting)", parts.evaluation, base, whole));
         println!("{}", row("the policy's calls alone", parts.policy, base, whole));
         let per = |s: f64, n: usize| 1e3 * s / n.max(1) as f64;

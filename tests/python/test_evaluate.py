@@ -295,16 +295,20 @@ def test_unknown_success_steps_is_refused_with_the_known_ones():
         PolicyEvaluator(TASK, 1, points=0, success_steps="last")
 
 
-def test_bench_parts_run_each_piece_and_the_zero_policy_executes_zeros(ev):
-    """`afro bench eval`'s timer: its zero-cost policy executes zero actions of the evaluation's shape, and each
-    part runs the evaluator it names (the policy acts in the evaluation's two runs and the calls-alone part's
-    two, one call per chunk of the 18 steps: 8, 8 and a cut 2)."""
+def test_bench_parts_run_each_piece_and_the_cheap_policy_executes_its_draws(ev):
+    """`afro bench eval`'s timer: its cheap policy executes, unchanged under the identity norm, predictions
+    [1, 9) of uniform draws in [-1, 1] from each call's rng (`policy_key`), and each part runs the evaluator it
+    names (the policy acts in the evaluation's two runs and the calls-alone part's two, one call per chunk of the
+    18 steps: 8, 8 and a cut 2)."""
     from afro_loops import bench  # noqa: E402 (needs the path set above)
 
-    still = bench._still(HORIZON, 4)  # pylint: disable=protected-access
-    out = ev.evaluate(still, params(0), norm(IDENTITY), SEED)
-    assert out["executed_actions"].shape == (BATCH, STEPS, 4)
-    assert not out["executed_actions"].any()
+    cheap = bench.random_actions(HORIZON, 4)
+    out = ev.evaluate(cheap, params(0), norm(IDENTITY), SEED)
+    for t in range(STEPS):
+        call, k = divmod(t, ACT)
+        draw = jax.random.uniform(policy_key(SEED, 0, call), (BATCH, HORIZON, 4), jnp.float32, -1.0, 1.0)
+        np.testing.assert_allclose(out["executed_actions"][:, t], np.asarray(draw)[:, OBS - 1 + k], atol=1e-6)
+    assert np.abs(out["executed_actions"]).max() > 0.5  # the hand is driven, not left at rest
     physics = PolicyEvaluator(TASK, BATCH, points=0, obs_steps=OBS, horizon=HORIZON, action_steps=ACT,
                               max_steps=STEPS)
     CAPTURED.clear()

@@ -23,9 +23,9 @@ pub struct EvalParts {
     pub steps: usize,
     pub calls: usize,
     pub renders: usize,
-    /// Env steps alone (zero actions, no clouds): the baseline.
+    /// Env steps alone (random actions in [-1, 1], no clouds): the baseline.
     pub physics: Timed,
-    /// Env steps and the clouds the policy would see (zero actions).
+    /// Env steps and the clouds the policy would see (random actions).
     pub env_and_render: Timed,
     /// The evaluation as the policy stage runs it.
     pub evaluation: Timed,

@@ -116,22 +116,23 @@ def expert_success_metaworld(task: str, episodes: int, seed: int = 0, steps: int
     return {"episodes": episodes, "success": wins, "seconds": time.perf_counter() - t0}
 
 
-_STILL: dict = {}  # (horizon, action_dim) -> the zero policy of that shape
+_RANDOM: dict = {}  # (horizon, action_dim) -> the random-action policy of that shape
 
 
-def _still(horizon: int, action_dim: int):
-    """A policy that costs nothing: zero actions [B, horizon, A] that still read the cloud (a zero times its mean)
-    so XLA cannot drop the renders it would otherwise never use. Cached per shape: `act_fn` is static to the
-    evaluator's jit, so one function object per shape keeps it to one compile."""
+def random_actions(horizon: int, action_dim: int):
+    """A policy that costs next to nothing but moves the hand as a policy does: actions [B, horizon, A] drawn
+    uniformly in [-1, 1] from the call's rng (a resting hand makes fewer contacts, and on the door its physics
+    ran 2.4x faster on an H200). It reads the cloud (a zero times its mean) so XLA cannot drop the renders it
+    would otherwise never use. Cached per shape: `act_fn` is static to the evaluator's jit, so one function
+    object per shape keeps it to one compile."""
     key = (horizon, action_dim)
-    if key not in _STILL:
+    if key not in _RANDOM:
         def act(params, inputs, rng):  # pylint: disable=unused-argument
             batch = inputs["agent_pos"].shape[0]
             touch = sum(0.0 * jnp.mean(v) for v in inputs.values())
-            return {"action": jnp.zeros((batch, horizon, action_dim), jnp.float32) + touch}
-        _STILL[key] = act
-    return _STILL[key]
-
+            return {"action": jax.random.uniform(rng, (batch, horizon, action_dim), jnp.float32, -1.0, 1.0) + touch}
+        _RANDOM[key] = act
+    return _RANDOM[key]
 
 
 def _timed(run) -> tuple[float, float]:
@@ -150,15 +151,16 @@ def evaluation_parts(full, physics, act_fn, params, norm: dict | None = None, se
     it and `physics` the same task, batch and steps with no clouds (points=0). Timed, each compiled once and then
     run on the next seed's episodes:
 
-    - physics: the env steps alone (a zero-action policy, no renders), the baseline;
-    - env_and_render: the same with the clouds the policy would see rendered (zero actions);
+    - physics: the env steps alone (`random_actions`, no renders), the baseline;
+    - env_and_render: the same with the clouds the policy would see rendered (random actions);
     - evaluation: the evaluation itself (the policy's actions);
     - policy: the policy's calls alone, as many as an episode makes, on fixed inputs of the evaluation's shapes.
 
     Returns {part: (compile s, run s)} with the batch, steps, policy calls and renders of an episode. `norm` as
-    `PolicyEvaluator.evaluate` takes it (None: identity; the cost does not depend on it). Zero actions move the
-    hand less than a policy's, so contacts (and so physics time) can differ a little."""
-    still = _still(full.horizon, full.action_dim)
+    `PolicyEvaluator.evaluate` takes it (None: identity; the cost does not depend on it). Random actions are not
+    the policy's: where the physics' cost depends on how the hand moves (contacts, solver iterations), the
+    evaluation can cost more than its parts add up to."""
+    cheap = random_actions(full.horizon, full.action_dim)
     out = {"batch": full.batch, "steps": full.max_steps, "calls": full.calls,
            "renders": full.calls * min(full.obs_steps, full.action_steps) + 1}
     def part(name, run):  # each part as it is measured: a long one cut short still says what it got
@@ -166,8 +168,8 @@ def evaluation_parts(full, physics, act_fn, params, norm: dict | None = None, se
         print(f"bench eval: {name}: compile {out[name][0]:.1f} s, run {out[name][1]:.2f} s", file=sys.stderr,
               flush=True)
 
-    part("physics", lambda s: physics.evaluate(still, params, norm, seed + s))
-    part("env_and_render", lambda s: full.evaluate(still, params, norm, seed + s))
+    part("physics", lambda s: physics.evaluate(cheap, params, norm, seed + s))
+    part("env_and_render", lambda s: full.evaluate(cheap, params, norm, seed + s))
     part("evaluation", lambda s: full.evaluate(act_fn, params, norm, seed + s))
     inputs = {"agent_pos": jnp.zeros((full.batch, full.obs_steps, full.agent_pos_dim), jnp.float32)}
     if full.points > 0:
