@@ -62,6 +62,22 @@ fn bad_inputs_give_one_clear_error() {
         assert!(text(&o).contains(&format!("`{bad}` is not a number of seconds")), "{}", text(&o));
     }
 
+    // `bench eval`: each bad input named before Python starts.
+    for (args, says) in [
+        (&["bench", "eval", "--batch", "0"][..], "--batch and --steps must be positive"),
+        (
+            &["bench", "eval", "--checkpoint", "/nonexistent.safetensors"][..],
+            "no checkpoint at /nonexistent.safetensors",
+        ),
+        (&["bench", "eval", "--checkpoint", "Cargo.toml", "-s", "seeds=[1]"][..], "with --checkpoint none is read"),
+        (&["bench", "eval", "/nonexistent.toml"][..], "cannot read config /nonexistent.toml"),
+    ] {
+        let o = afro(args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {}", text(&o));
+        assert!(text(&o).starts_with("error: ") && text(&o).contains(says), "{args:?}: {}", text(&o));
+        assert_eq!(text(&o).lines().count(), 1, "{}", text(&o));
+    }
+
     let o = afro(&["no-such-command"]);
     assert_eq!(o.status.code(), Some(2));
 }

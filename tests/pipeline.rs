@@ -323,6 +323,20 @@ fn run_trains_policies_evaluates_them_on_mjx_and_reports() {
         .output()
         .unwrap();
     assert!(!o.status.success() && text(&o).contains("--json /nonexistent/dir/e.json"), "{}", text(&o));
+    // `bench eval` acts with the same checkpoint on its own task, and times each part of one batch.
+    let o = afro()
+        .args(["bench", "eval", "--checkpoint", ck.to_str().unwrap(), "--batch", "2", "--steps", "4"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("afro bench eval: dial-turn on cpu, 2 episodes of 4 steps together"), "{t}");
+    assert!(t.contains(&format!("(the policy of {})", ck.display())), "{t}");
+    for row in
+        ["| physics alone", "| physics + clouds", "| the evaluation (policy acting)", "| the policy's calls alone"]
+    {
+        assert_eq!(t.matches(row).count(), 1, "{row}: {t}");
+    }
     // The same parameters act with the other DDIM update when asked; an unknown one is refused with the choices.
     let eval = |update: &str| {
         afro()

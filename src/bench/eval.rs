@@ -4,7 +4,7 @@
 
 use crate::cmd::{device_kind, with_python};
 use afro_training::config::RunConfig;
-use afro_training::eval_parts::{evaluation_parts, Timed};
+use afro_training::eval_parts::{checkpoint_evaluation_parts, evaluation_parts, Timed};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -25,8 +25,13 @@ pub struct Args {
     /// 16-40).
     #[arg(long)]
     pub steps: Option<usize>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Seed of the episodes (and of a random init) [default: 0; with --checkpoint its run's evaluation seed].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Act with this trained policy (RUN_DIR/policy/last.safetensors) instead of a random init: its network,
+    /// normaliser, action protocol and scene, on its task unless --task names another (the config is not read).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
 }
 
 fn row(what: &str, t: Timed, base: f64, whole: f64) -> String {
@@ -40,22 +45,35 @@ fn row(what: &str, t: Timed, base: f64, whole: f64) -> String {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let cfg = RunConfig::load(&a.config, &a.set)?;
-    let task = a.task.clone().unwrap_or_else(|| cfg.tasks[0].clone());
-    afro_envs::registry::find_simulated(&task)?;
-    let batch = a.batch.unwrap_or(cfg.policy.eval_batch.min(cfg.policy.eval_episodes));
-    anyhow::ensure!(batch > 0 && a.steps != Some(0), "--batch and --steps must be positive");
+    anyhow::ensure!(a.batch != Some(0) && a.steps != Some(0), "--batch and --steps must be positive");
+    if let Some(t) = &a.task {
+        afro_envs::registry::find_simulated(t)?;
+    }
+    let (cfg, source) = match &a.checkpoint {
+        Some(ck) => {
+            anyhow::ensure!(ck.exists(), "no checkpoint at {}", ck.display());
+            anyhow::ensure!(a.set.is_empty(), "-s changes a config, and with --checkpoint none is read");
+            (None, format!("the policy of {}", ck.display()))
+        }
+        None => (Some(RunConfig::load(&a.config, &a.set)?), format!("a random-init policy of {}", a.config.display())),
+    };
     with_python(|py| {
         let kind = device_kind(py)?;
-        let parts = evaluation_parts(py, &cfg, &task, batch, a.steps, a.seed)?;
+        let parts = match (&cfg, &a.checkpoint) {
+            (Some(cfg), _) => {
+                let task = a.task.clone().unwrap_or_else(|| cfg.tasks[0].clone());
+                afro_envs::registry::find_simulated(&task)?;
+                let batch = a.batch.unwrap_or(cfg.policy.eval_batch.min(cfg.policy.eval_episodes));
+                (task.clone(), evaluation_parts(py, cfg, &task, batch, a.steps, a.seed.unwrap_or(0))?)
+            }
+            (None, Some(ck)) => checkpoint_evaluation_parts(py, ck, a.task.clone(), a.batch, a.steps, a.seed)?,
+            (None, None) => unreachable!("a config is read unless a checkpoint is given"),
+        };
+        let (task, parts) = parts;
         println!(
             "afro bench eval: {task} on {kind}, {} episodes of {} steps together, {} policy calls and {} cloud \
-             renders an episode ({})",
-            parts.batch,
-            parts.steps,
-            parts.calls,
-            parts.renders,
-            a.config.display()
+             renders an episode ({source})",
+            parts.batch, parts.steps, parts.calls, parts.renders
         );
         let (base, whole) = (parts.physics.run_s, parts.evaluation.run_s);
         println!("\n| part | compile s | run s | vs physics | of the evaluation |");

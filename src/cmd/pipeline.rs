@@ -241,6 +241,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             ddim_update: a.ddim_update,
             online: a.online,
             starts,
+            max_steps: None,
         };
         let e = afro_training::policy::evaluate_checkpoint(py, &a.checkpoint, &request)?;
         let r = &e.result;

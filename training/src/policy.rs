@@ -600,12 +600,45 @@ pub struct EvalRequest {
     /// Run the episodes a demo set started from (its seed and kept episodes) instead of `episodes` of `seed`:
     /// whether the policy reproduces its own demos.
     pub starts: Option<crate::demos::DemoStarts>,
+    /// Env steps per episode in place of the run's (`afro bench eval --steps`; None: the run's).
+    pub max_steps: Option<usize>,
 }
 
 /// Evaluates a policy checkpoint (`last` or `best`); the network, the normaliser, the action protocol and, unless
 /// asked otherwise, the task, episodes and DDIM update come from the checkpoint itself. Returns the task, the DDIM
 /// update it acted with and the result.
 pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -> anyhow::Result<CheckpointEval> {
+    let describe = afro_lowering::error::py_error(py);
+    let c = checkpoint_acting(py, path, request)?;
+    let (act, params, norms) = (c.acting.act.apply_fn.bind(py), c.params.bind(py), c.norms.bind(py));
+    let which = request.starts.as_ref().map_or(Episodes::First(c.episodes), |s| Episodes::At(&s.indices));
+    let result = c.acting.evaluator.evaluate(py, act.as_any(), params, norms, c.seed, which).map_err(describe)?;
+    Ok(CheckpointEval { task: c.task, ddim_update: c.ddim_update, parameters: c.parameters, seed: c.seed, result })
+}
+
+/// A policy checkpoint ready to act: the evaluator and acting graph its stored config builds, its parameters and
+/// normaliser as the evaluator takes them, and what [`evaluate_checkpoint`] resolved from the request.
+pub(crate) struct CheckpointActing {
+    pub(crate) acting: std::rc::Rc<Acting>,
+    pub(crate) params: Py<PyAny>,
+    pub(crate) norms: Py<PyAny>,
+    pub(crate) task: String,
+    pub(crate) ddim_update: afro_models::diffusion::DdimUpdate,
+    pub(crate) parameters: &'static str,
+    pub(crate) seed: u64,
+    pub(crate) episodes: usize,
+    /// The stored policy stage settings, the clouds' frame and the scene the demos were made in.
+    pub(crate) stage: PolicyStageConfig,
+    pub(crate) frame: afro_envs::PointFrame,
+    pub(crate) scene: afro_envs::Scene,
+}
+
+/// Loads a policy checkpoint for acting as [`evaluate_checkpoint`] describes.
+pub(crate) fn checkpoint_acting(
+    py: Python<'_>,
+    path: &Path,
+    request: &EvalRequest,
+) -> anyhow::Result<CheckpointActing> {
     let describe = afro_lowering::error::py_error(py);
     let ck = Checkpoint::load(path)?;
     if ck.meta.kind != "policy" {
@@ -693,7 +726,7 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
         task,
         batch,
         action_steps: stage.action_steps,
-        max_steps: stage.eval_max_steps,
+        max_steps: request.max_steps.or(stage.eval_max_steps),
         success_steps: stage.success_steps,
         points: stage.eval_points,
         frame: point_frame,
@@ -703,10 +736,19 @@ pub fn evaluate_checkpoint(py: Python<'_>, path: &Path, request: &EvalRequest) -
     };
     let acting = Acting::get(py, &settings, &model)?;
     let norms = norm_dict(py, &norm)?;
-    let (act, params, norms) = (acting.act.apply_fn.bind(py), params.as_any(), norms.as_any());
-    let which = request.starts.as_ref().map_or(Episodes::First(episodes), |s| Episodes::At(&s.indices));
-    let result = acting.evaluator.evaluate(py, act.as_any(), params, norms, seed, which).map_err(describe)?;
-    Ok(CheckpointEval { task: task.to_string(), ddim_update: model.sampler.ddim_update, parameters, seed, result })
+    Ok(CheckpointActing {
+        acting,
+        params: params.into_any().unbind(),
+        norms: norms.into_any().unbind(),
+        task: task.to_string(),
+        ddim_update: model.sampler.ddim_update,
+        parameters,
+        seed,
+        episodes,
+        stage,
+        frame: point_frame,
+        scene,
+    })
 }
 
 /// What [`evaluate_checkpoint`] ran and what came of it, with the defaults it resolved from the checkpoint.
