@@ -11,7 +11,8 @@
 #     (when .device has grown past a call beside the tree: `device-gpu.sh fit` here first moves its largest files,
 #      cut where larger than a call, into part folders, and says what to carry)
 #     (one folder per call: a call carries at most 64 MiB with the working tree, ~23 MiB)
-#     then device-gpu.sh bench | bench-eval [ARGS] | parallel | protocol TASK | protocol-start TASK (these need the MetaWorld archive)
+#     then device-gpu.sh bench | bench-eval [ARGS] | parallel | protocol TASK | protocol-start TASK (these but
+#     bench-eval need the MetaWorld archive)
 #     or   BUDGET=S NO_EVAL=1 device-gpu.sh experts-start adroit-door adroit-pen, then experts-wait SECONDS calls
 #          (CACHES=1 on the last returns the compiled kernels; put them in .device/ for the next machine's setup,
 #          and the returned TASK.tar in .device/experts/: the next machine's experts-start resumes from it)

@@ -34,6 +34,14 @@ pub struct Args {
     pub checkpoint: Option<PathBuf>,
 }
 
+/// The policy a benchmark acts with.
+enum Acting<'a> {
+    /// A random init of the config's policy network.
+    RandomInit(Box<RunConfig>),
+    /// A trained policy checkpoint.
+    Trained(&'a std::path::Path),
+}
+
 fn row(what: &str, t: Timed, base: f64, whole: f64) -> String {
     format!(
         "| {what} | {:.1} | {:.2} | {:.2} | {:.0} % |",
@@ -49,27 +57,29 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(t) = &a.task {
         afro_envs::registry::find_simulated(t)?;
     }
-    let (cfg, source) = match &a.checkpoint {
+    // What acts, read and checked before Python starts.
+    let acting = match &a.checkpoint {
         Some(ck) => {
             anyhow::ensure!(ck.exists(), "no checkpoint at {}", ck.display());
             anyhow::ensure!(a.set.is_empty(), "-s changes a config, and with --checkpoint none is read");
-            (None, format!("the policy of {}", ck.display()))
+            Acting::Trained(ck)
         }
-        None => (Some(RunConfig::load(&a.config, &a.set)?), format!("a random-init policy of {}", a.config.display())),
+        None => Acting::RandomInit(Box::new(RunConfig::load(&a.config, &a.set)?)),
     };
     with_python(|py| {
         let kind = device_kind(py)?;
-        let parts = match (&cfg, &a.checkpoint) {
-            (Some(cfg), _) => {
+        let (task, parts, source) = match &acting {
+            Acting::RandomInit(cfg) => {
                 let task = a.task.clone().unwrap_or_else(|| cfg.tasks[0].clone());
-                afro_envs::registry::find_simulated(&task)?;
                 let batch = a.batch.unwrap_or(cfg.policy.eval_batch.min(cfg.policy.eval_episodes));
-                (task.clone(), evaluation_parts(py, cfg, &task, batch, a.steps, a.seed.unwrap_or(0))?)
+                let parts = evaluation_parts(py, cfg, &task, batch, a.steps, a.seed.unwrap_or(0))?;
+                (task, parts, format!("a random-init policy of {}", a.config.display()))
             }
-            (None, Some(ck)) => checkpoint_evaluation_parts(py, ck, a.task.clone(), a.batch, a.steps, a.seed)?,
-            (None, None) => unreachable!("a config is read unless a checkpoint is given"),
+            Acting::Trained(ck) => {
+                let (task, parts) = checkpoint_evaluation_parts(py, ck, a.task.clone(), a.batch, a.steps, a.seed)?;
+                (task, parts, format!("the policy of {}", ck.display()))
+            }
         };
-        let (task, parts) = parts;
         println!(
             "afro bench eval: {task} on {kind}, {} episodes of {} steps together, {} policy calls and {} cloud \
              renders an episode ({source})",

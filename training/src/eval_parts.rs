@@ -115,10 +115,10 @@ pub fn evaluation_parts(
     time_parts(py, &acting, &physics, params.as_any(), &py.None().into_bound(py), seed)
 }
 
-/// The same for a trained policy (returned with the task it ran): `checkpoint`'s network, parameters, normaliser, action protocol and scene, on
-/// its task unless `task` names another, its evaluation batch unless `batch` is given, `seed`'s episodes (None:
-/// its evaluation seed). Where the physics' cost depends on how the hand moves, this is what an evaluation of
-/// that policy costs.
+/// The same for a trained policy, returned with the task it ran: `checkpoint`'s network, parameters, normaliser,
+/// action protocol and scene, on its task unless `task` names another, its evaluation batch unless `batch` is
+/// given, `seed`'s episodes (None: its evaluation seed). Where the physics' cost depends on how the hand moves,
+/// this is what an evaluation of that policy costs.
 pub fn checkpoint_evaluation_parts(
     py: Python<'_>,
     checkpoint: &Path,
